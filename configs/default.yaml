@@ -1,0 +1,79 @@
+# Default configuration: every key documented. Override any key from the command line with
+#   python -m pipeline reconstruct ... --set section.key=value
+# Another config file can start from this one and change a few keys (see fast_cpu.yaml, kaggle.yaml).
+
+pairs:
+  # Strategies, combined by union: exhaustive | retrieval | prematch | topics.
+  strategies: [exhaustive]
+  # Below this many images every pair is matched (exhaustive), whatever `strategies` says.
+  exhaustive_below: 20
+  retrieval:
+    top_k: 10              # most similar images kept per image
+    min_similarity: 0.0    # pairs with a higher global similarity are also kept (beyond top_k)...
+    max_extra: 0           # ...up to this many extra per image (0: threshold only filters top_k)
+    min_pairs_per_image: 5 # every image keeps at least this many partners
+    vocabulary_size: 64    # VLAD clusters, learned on the scene's own RootSIFT descriptors
+    max_size: 640          # longest side at which retrieval features are computed
+    max_keypoints: 1500
+  prematch:
+    max_size: 480          # fast low-resolution SIFT matching
+    min_inliers: 30
+  topics:
+    top_k: 10              # pairs kept per image by topic covisibility (needs TopicFM weights)
+
+matcher:
+  # topicfm (needs weights) or sift. When topicfm's weights are missing the run falls back to
+  # SIFT with one loud warning, recorded in the run summary.
+  name: topicfm
+  topicfm:
+    weights: weights/topicfm_fast.ckpt   # released checkpoint (topicfm_fast.ckpt / topicfm_plus.ckpt)
+    variant: fast                        # fast | plus (must agree with the checkpoint)
+    max_size: 1472                       # longest side fed to the network (the paper's IMC setting)
+    match_threshold: 0.2                 # coarse dual-softmax confidence threshold
+    device: auto                         # auto | cpu | cuda
+    fp16: true                           # fp16 autocast on CUDA (ignored on CPU)
+  sift:
+    max_size: 1600          # images are downscaled so the longest side is at most this
+    max_keypoints: 8000
+    root_sift: true         # RootSIFT descriptors (L1-normalise, sqrt)
+    ratio: 0.85             # Lowe ratio test threshold
+    mutual: true            # keep only mutual nearest neighbours
+    contrast_threshold: 0.02
+
+merge:
+  # Per-pair matches are merged into one keypoint set per image so tracks form across pairs: each
+  # image's match positions are snapped to a grid of `cell_px` pixels (original image pixels), and
+  # each occupied cell keeps its best-scored position.
+  cell_px: 2.0
+
+verification:
+  # Fundamental matrix per pair with OpenCV USAC_MAGSAC on the merged keypoints.
+  threshold_px: 1.0       # MAGSAC threshold in pixels of the original image
+  confidence: 0.9999
+  max_iters: 10000
+  min_inliers: 15         # pairs with fewer inliers are dropped
+
+cameras:
+  model: SIMPLE_RADIAL
+  shared: false             # true: one camera for the whole scene
+  focal_prior: 1.2          # without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
+
+mapping:
+  method: incremental       # incremental (pycolmap.incremental_mapping) | global (pycolmap.global_mapping)
+  min_model_size: 3
+  multiple_models: true
+  seed: 0
+  num_threads: 2
+  min_num_matches: 15
+  init_min_num_inliers: 50  # mapper's minimum inliers for the initial pair
+  abs_pose_min_num_inliers: 20
+  ba_refine_principal_point: false
+
+run:
+  seed: 0
+
+fmatrix:
+  # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.
+  threshold_px: 0.15        # the TopicFM paper's MAGSAC threshold for IMC2022
+  confidence: 0.9999
+  max_iters: 20000

@@ -1,0 +1,12 @@
+# Kaggle notebook settings: TopicFM on the GPU with the released checkpoint attached as a dataset.
+base: default.yaml
+matcher:
+  name: topicfm
+  topicfm:
+    weights: /kaggle/input/topicfm-weights/topicfm_fast.ckpt
+    variant: fast
+    max_size: 1472
+    device: cuda
+    fp16: true
+mapping:
+  num_threads: 4

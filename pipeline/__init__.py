@@ -1,0 +1,7 @@
+"""Kaggle-style Structure-from-Motion pipeline built around the TopicFM matcher.
+
+Data flow (one function per arrow, each stage cached on disk):
+images -> pairs.txt -> matches.h5 -> keypoints.h5 -> verified.h5 -> database.db -> sparse/<k>/ -> submission.csv
+"""
+
+__version__ = "0.1.0"

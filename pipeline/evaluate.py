@@ -1,0 +1,222 @@
+"""``python -m pipeline evaluate``: score an IMC submission against labels with the IMC2023/2024/2025 metric.
+
+Labels and submission rows are matched per (dataset, scene) by ``pipeline.metrics.tables.image_key``
+(IMC2025: per dataset, as the submission's scene is a cluster label). The mean is the
+leaderboard's: over the scenes of a dataset, then over datasets (IMC2025: per-dataset scores
+in [0, 1]; the leaderboard shows 100 times their mean).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+import numpy as np
+
+from pipeline.atomic import write_text_atomic
+from pipeline.metrics import imc2023, imc2024, imc2025
+from pipeline.metrics.rotations import camera_centres
+from pipeline.metrics.tables import PoseTable, SceneThresholds, TableError, TableSource, image_key, read_poses, read_thresholds
+
+LOG = logging.getLogger(__name__)
+METRICS = ("imc2023", "imc2024", "imc2025")
+
+
+def _index(table: PoseTable, rows: np.ndarray, keys: list[str]) -> dict[str, int]:
+    """Map image key -> row, refusing an image listed twice."""
+    out: dict[str, int] = {}
+    for row, key in zip(rows, keys):
+        if key in out:
+            raise TableError(f"{table.name}, line {table.line[row]}: image {table.image[row]!r} is listed twice "
+                             f"(first on line {table.line[out[key]]})")
+        out[key] = int(row)
+    return out
+
+
+def _scene_thresholds(thresholds: dict[tuple[str, str], SceneThresholds], name: str, dataset: str, scene: str,
+                      field: str) -> SceneThresholds:
+    """The thresholds of one scene, refusing a scene without them or without the metric's column."""
+    found = thresholds.get((dataset, scene))
+    if found is None:
+        raise TableError(f"{name}: no thresholds for scene {dataset}/{scene}")
+    if getattr(found, field) is None:
+        column = "thresholds" if field == "centre_m" else "rotation_thresholds_deg/translation_thresholds_m"
+        raise TableError(f"{name}: column {column!r} is needed for this metric (scene {dataset}/{scene})")
+    return found
+
+
+def _aligned_poses(gt: PoseTable, sub: PoseTable, gt_rows: np.ndarray, sub_rows: np.ndarray, dataset: str,
+                   scene: str | None, missing: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Submission poses aligned with the GT rows, and their submission rows (-1: missing).
+
+    A missing image is an error (``missing="error"``) or gets the identity pose (``"identity"``)
+    or NaN (``"nan"``, i.e. unregistered for the centre-based metrics).
+    """
+    gt_keys = [image_key(gt.image[r], dataset, scene) for r in gt_rows]
+    _index(gt, gt_rows, gt_keys)
+    found = _index(sub, sub_rows, [image_key(sub.image[r], dataset, scene) for r in sub_rows])
+    rows = np.array([found.get(k, -1) for k in gt_keys], dtype=np.int64)
+    present = rows >= 0
+    if not present.all() and missing == "error":
+        first = gt_rows[np.argmin(present)]
+        raise TableError(f"{sub.name}: image {gt.image[first]!r} of {dataset}/{gt.scene[first]} "
+                         f"({gt.name}, line {gt.line[first]}) is missing from the submission "
+                         f"({int((~present).sum())} missing in all; --allow-missing scores them as unregistered)")
+    fill = 0.0 if missing == "identity" else np.nan
+    R = np.full((len(rows), 3, 3), fill)
+    if missing == "identity":
+        R[:] = np.eye(3)
+    t = np.full((len(rows), 3), fill)
+    R[present], t[present] = sub.R[rows[present]], sub.t[rows[present]]
+    extra = len(found) - int(present.sum())
+    if extra:
+        LOG.warning("%s: %d image(s) of %s are not in the labels and are ignored", sub.name, extra,
+                    f"{dataset}/{scene}" if scene else dataset)
+    return R, t, rows
+
+
+def _scene_groups(table: PoseTable) -> dict[tuple[str, str], np.ndarray]:
+    """Rows of each (dataset, scene), in file order."""
+    groups: dict[tuple[str, str], list[int]] = {}
+    for row, key in enumerate(zip(table.dataset, table.scene)):
+        groups.setdefault(key, []).append(row)
+    return {k: np.asarray(v) for k, v in groups.items()}
+
+
+def _dataset_means(scenes: dict[str, float]) -> dict[str, float]:
+    """Mean score of each dataset over its ``"dataset/scene"`` entries."""
+    per: dict[str, list[float]] = {}
+    for key, value in scenes.items():
+        per.setdefault(key.split("/", 1)[0], []).append(value)
+    return {d: float(np.mean(v)) for d, v in per.items()}
+
+
+def _evaluate_per_scene(gt: PoseTable, sub: PoseTable, thresholds: dict[tuple[str, str], SceneThresholds],
+                        th_name: str, metric: str, allow_missing: bool) -> dict[str, float]:
+    """IMC2023 / IMC2024 score of every labelled scene, keyed ``"dataset/scene"``."""
+    sub_groups = _scene_groups(sub)
+    scenes: dict[str, float] = {}
+    for (dataset, scene), gt_rows in _scene_groups(gt).items():
+        sub_rows = sub_groups.get((dataset, scene), np.zeros(0, dtype=np.int64))
+        if metric == "imc2023":
+            th = _scene_thresholds(thresholds, th_name, dataset, scene, "rotation_deg")
+            R, t, _ = _aligned_poses(gt, sub, gt_rows, sub_rows, dataset, scene,
+                                     "identity" if allow_missing else "error")
+            value = imc2023.score_scene(gt.R[gt_rows], gt.t[gt_rows], R, t, th.rotation_deg, th.translation_m)
+        else:
+            th = _scene_thresholds(thresholds, th_name, dataset, scene, "centre_m")
+            order = np.argsort([gt.image[r] for r in gt_rows], kind="stable")  # the official sorts by image path
+            gt_rows = gt_rows[order]
+            R, t, _ = _aligned_poses(gt, sub, gt_rows, sub_rows, dataset, scene, "nan")
+            value = imc2024.score_scene(gt.R[gt_rows], gt.t[gt_rows], R, t, th.centre_m)
+        scenes[f"{dataset}/{scene}"] = value
+        LOG.info("%s %s/%s: %.4f", metric, dataset, scene, value)
+    return scenes
+
+
+def _evaluate_clusters(gt: PoseTable, sub: PoseTable, thresholds: dict[tuple[str, str], SceneThresholds],
+                       th_name: str, allow_missing: bool) -> dict:
+    """IMC2025 score of every labelled dataset, with its mAA, clusterness and per-GT-scene mAA."""
+    counts = {len(v.centre_m) for v in thresholds.values() if v.centre_m is not None}
+    if len(counts) > 1:
+        raise TableError(f"{th_name}: the number of 'thresholds' varies per scene ({sorted(counts)})")
+    datasets, scenes, clusterness, maa = {}, {}, {}, {}
+    for dataset in dict.fromkeys(gt.dataset):
+        gt_rows = np.flatnonzero(gt.dataset == dataset)
+        sub_rows = np.flatnonzero(sub.dataset == dataset)
+        if len(sub_rows) == 0 and not allow_missing:
+            raise TableError(f"{sub.name}: dataset {dataset!r} is missing from the submission")
+        sub_keys = {image_key(sub.image[r], dataset) for r in sub_rows}
+        gt_keys = {image_key(gt.image[r], dataset) for r in gt_rows}
+        if sub_keys - gt_keys:
+            raise TableError(f"{sub.name}: image {sorted(sub_keys - gt_keys)[0]!r} does not belong to the GT "
+                             f"dataset {dataset!r}")
+        R, t, rows = _aligned_poses(gt, sub, gt_rows, sub_rows, dataset, None, "nan" if allow_missing else "error")
+        clusters = np.where(rows >= 0, sub.scene[np.maximum(rows, 0)] if len(sub) else "", imc2025.OUTLIERS)
+        gt_scenes = gt.scene[gt_rows]
+        th = {s: _scene_thresholds(thresholds, th_name, dataset, s, "centre_m").centre_m
+              for s in dict.fromkeys(gt_scenes) if s != imc2025.OUTLIERS}
+        order = list(dict.fromkeys(sub.scene[sub_rows]))
+        if (rows < 0).any() and imc2025.OUTLIERS not in order:
+            order.append(imc2025.OUTLIERS)
+        result = imc2025.score_dataset(gt_scenes, camera_centres(gt.R[gt_rows], gt.t[gt_rows]), clusters,
+                                       camera_centres(R, t), th, cluster_order=order)
+        datasets[dataset], clusterness[dataset], maa[dataset] = result.score, result.clusterness, result.maa
+        scenes.update({f"{dataset}/{s}": v for s, v in result.scene_maa.items()})
+        LOG.info("imc2025 %s: score %.4f (mAA %.4f, clusterness %.4f)", dataset, result.score, result.maa,
+                 result.clusterness)
+    return {"datasets": datasets, "scenes": scenes, "clusterness": clusterness, "maa": maa}
+
+
+def evaluate(labels: TableSource, thresholds: TableSource, submission: TableSource, metric: str = "imc2023",
+             allow_missing: bool = False) -> dict:
+    """Score ``submission`` against ``labels`` (paths or DataFrames); returns the JSON-able result.
+
+    Keys: ``metric``, ``mean`` (over datasets of the mean over their scenes), ``datasets``,
+    ``scenes`` (``"dataset/scene"``); imc2025 adds per-dataset ``clusterness`` and ``maa``, and
+    its ``scenes`` are the per-GT-scene mAA of the associated cluster. Raises ``TableError``.
+    """
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; choose one of {', '.join(METRICS)}")
+    gt = read_poses(labels, "labels")
+    sub = read_poses(submission, "submission")
+    th, th_name = read_thresholds(thresholds)
+    if len(gt) == 0:
+        raise TableError(f"{gt.name}: no labelled images")
+    if metric == "imc2025":
+        result = _evaluate_clusters(gt, sub, th, th_name, allow_missing)
+    else:
+        scenes = _evaluate_per_scene(gt, sub, th, th_name, metric, allow_missing)
+        result = {"datasets": _dataset_means(scenes), "scenes": scenes}
+    return {"metric": metric, "mean": float(np.mean(list(result["datasets"].values()))), **result}
+
+
+def format_table(result: dict) -> str:
+    """Markdown table of the per-scene scores, the per-dataset means and the overall mean."""
+    lines = [f"| dataset | scene | {result['metric']} |", "|---|---|---:|"]
+    for key, value in result["scenes"].items():
+        dataset, scene = key.split("/", 1)
+        lines.append(f"| {dataset} | {scene} | {value:.4f} |")
+    for dataset, value in result["datasets"].items():
+        extra = ""
+        if "clusterness" in result:
+            extra = f" (mAA {result['maa'][dataset]:.4f}, clusterness {result['clusterness'][dataset]:.4f})"
+        lines.append(f"| {dataset} | **mean**{extra} | {value:.4f} |")
+    lines.append(f"| **all** | **mean over datasets** | **{result['mean']:.4f}** |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``evaluate`` command's argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="python -m pipeline evaluate",
+        description="Score an IMC submission against ground-truth labels with the IMC2023, IMC2024 or IMC2025 "
+                    "metric; prints a per-scene Markdown table and the means.",
+        epilog="Images match per scene on their path without any leading train/ or test/, <dataset>/, <scene>/ "
+               "and images/ components (IMC2025: per dataset, without train/ or test/ and <dataset>/).")
+    parser.add_argument("--labels", required=True, help="GT labels CSV (train_labels.csv layout, 2023/2024/2025)")
+    parser.add_argument("--thresholds", required=True, help="per-scene thresholds CSV")
+    parser.add_argument("--submission", required=True, help="submission CSV")
+    parser.add_argument("--metric", choices=METRICS, default="imc2023", help="metric (default: imc2023)")
+    parser.add_argument("--allow-missing", action="store_true",
+                        help="score GT images missing from the submission as unregistered instead of failing "
+                             "(imc2023: identity pose, zero translation; imc2025: label 'outliers')")
+    parser.add_argument("--json", metavar="FILE", help="also write the scores as JSON")
+    return parser
+
+
+def cli(argv: list[str]) -> int:
+    """Run the ``evaluate`` command; returns the exit status (2 on unusable input)."""
+    args = build_parser().parse_args(argv)
+    try:
+        result = evaluate(args.labels, args.thresholds, args.submission, args.metric, args.allow_missing)
+    except TableError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table(result))
+    if args.json:
+        write_text_atomic(args.json, json.dumps(result, indent=2) + "\n")
+        LOG.info("wrote %s", args.json)
+    return 0

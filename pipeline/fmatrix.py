@@ -1,0 +1,112 @@
+"""IMC2022: one fundamental matrix per ``test.csv`` pair -> ``sample_id,fundamental_matrix``.
+
+Input layout (Kaggle IMC2022): ``DIR/test.csv`` with ``sample_id,batch_id,image_1_id,image_2_id`` and
+images in ``DIR/test_images/<batch_id>/<image_id>.png``. Matches are cached per batch in
+``WORK/<batch_id>/matches-*.h5`` (resumable); F is estimated with USAC_MAGSAC on the raw matches in
+original-image pixels. A pair with fewer than 8 matches, or without a model, gets the zero matrix.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import logging
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.atomic import write_text_atomic
+from pipeline.config import ConfigError, config_hash, load_config
+from pipeline.images import IMAGE_EXTENSIONS
+from pipeline.match_pairs import match_pairs, read_all_matches
+from pipeline.reconstruct import MatcherProvider, seed_everything
+from pipeline.verification import estimate_fundamental
+
+logger = logging.getLogger(__name__)
+
+TEST_COLUMNS = ("sample_id", "batch_id", "image_1_id", "image_2_id")
+
+
+class FmatrixInputError(ValueError):
+    """test.csv or its images cannot be used; the message names the file."""
+
+
+def read_test_csv(path: Path) -> list[dict[str, str]]:
+    """Read IMC2022 ``test.csv``, checking its columns."""
+    if not path.is_file():
+        raise FmatrixInputError(f"{path}: test.csv not found (IMC2022 layout: DIR/test.csv, DIR/test_images/<batch>/)")
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in TEST_COLUMNS if c not in (reader.fieldnames or [])]
+        if missing:
+            raise FmatrixInputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(TEST_COLUMNS)}")
+        return [{c: row[c].strip() for c in TEST_COLUMNS} for row in reader]
+
+
+def _image_name(folder: Path, image_id: str) -> str:
+    for ext in (".png", *IMAGE_EXTENSIONS):
+        if (folder / f"{image_id}{ext}").is_file():
+            return f"{image_id}{ext}"
+    return f"{image_id}.png"  # missing: the matcher stage reports it and the pair gets a zero F
+
+
+def format_fmatrix(F: np.ndarray) -> str:
+    """Nine row-major values separated by single spaces, as the IMC2022 metric parses them."""
+    return " ".join(f"{v:.8e}" for v in np.asarray(F, dtype=np.float64).reshape(-1))
+
+
+def run(data: Path, out: Path, config: dict, work: Path) -> dict[str, int]:
+    """Match every test.csv pair and write the submission; return counts (pairs, with F, zero F)."""
+    rows = read_test_csv(data / "test.csv")
+    seed_everything(int(config["run"]["seed"]))
+    matchers = MatcherProvider(config)
+    matcher = matchers.get()
+    conf = config["fmatrix"]
+    by_batch: dict[str, list[dict[str, str]]] = defaultdict(list)
+    for row in rows:
+        by_batch[row["batch_id"]].append(row)
+    results: dict[str, np.ndarray] = {}
+    for batch in sorted(by_batch):
+        folder = data / "test_images" / batch
+        named = [(r["sample_id"], _image_name(folder, r["image_1_id"]), _image_name(folder, r["image_2_id"])) for r in by_batch[batch]]
+        pairs = sorted({(a, b) for _, a, b in named})
+        path = work / batch / f"matches-{matcher.name}-{config_hash(matcher.signature())}.h5"
+        match_pairs(matcher, folder, pairs, path)
+        matches = read_all_matches(path, pairs)
+        for sample_id, a, b in named:
+            m = matches[(a, b)]
+            F, _ = estimate_fundamental(m["keypoints0"], m["keypoints1"], conf["threshold_px"], conf["confidence"], conf["max_iters"], int(config["run"]["seed"]))
+            results[sample_id] = F if F is not None else np.zeros((3, 3))
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(["sample_id", "fundamental_matrix"])
+    for row in rows:
+        writer.writerow([row["sample_id"], format_fmatrix(results[row["sample_id"]])])
+    write_text_atomic(out, buf.getvalue())
+    zero = sum(1 for F in results.values() if not np.any(F))
+    if matchers.fallback:
+        logger.warning("NOTE: %s", matchers.fallback)
+    return {"pairs": len(rows), "with_F": len(rows) - zero, "zero_F": zero}
+
+
+def cli(argv: list[str]) -> int:
+    """``python -m pipeline fmatrix --data DIR --out SUBMISSION.csv``."""
+    p = argparse.ArgumentParser(prog="python -m pipeline fmatrix", description="IMC2022: a fundamental matrix per test.csv pair.")
+    p.add_argument("--data", required=True, type=Path, help="folder with test.csv and test_images/")
+    p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
+    p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
+    p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
+    p.add_argument("--work", type=Path, default=Path("work/imc2022"), help="cache folder for matches")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    args = p.parse_args(argv)
+    overrides = args.overrides + ([f"matcher.name={args.matcher}"] if args.matcher else [])
+    try:
+        config = load_config(args.config, overrides)
+        counts = run(args.data, args.out, config, args.work)
+    except (ConfigError, FmatrixInputError) as exc:
+        logger.error("%s", exc)
+        return 2
+    logger.info("wrote %s: %d pairs, %d with F, %d zero", args.out, counts["pairs"], counts["with_F"], counts["zero_F"])
+    return 0

@@ -1,0 +1,113 @@
+"""Stage 3: merge per-pair matches into one keypoint set per image, so tracks form across pairs.
+
+Detector-free matchers (TopicFM) give each pair its own keypoint positions. Every position an image
+takes part in is snapped to a grid of ``cell_px`` original-image pixels; each occupied cell becomes
+one keypoint, placed at the best-scored position that fell in it. Each pair's matches then become
+index pairs into those keypoint sets, kept one-to-one (best score first). Detector-based matchers
+(SIFT) pass through unchanged apart from merging positions closer than a cell.
+
+``keypoints.h5``: ``/keypoints/<name>`` float32 (N, 2) and ``/scores/<name>`` float32 (N,) per image;
+``/matches/<name0>/<name1>`` uint32 (M, 2) keypoint indices and ``/match_scores/<name0>/<name1>``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+from pipeline.atomic import atomic_path
+from pipeline.match_pairs import read_all_matches
+from pipeline.pairs import Pair
+
+logger = logging.getLogger(__name__)
+
+
+def _cells(xy: np.ndarray, cell: float) -> np.ndarray:
+    """Integer grid cell id of each position (x major, y minor), as int64."""
+    q = np.floor(xy / cell).astype(np.int64)
+    return q[:, 1] * (1 << 31) + q[:, 0]
+
+
+def merge_image_keypoints(xy: np.ndarray, score: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Snap positions to cells; return (cell ids sorted, keypoint xy per cell, best score per cell)."""
+    ids = _cells(xy, cell)
+    # Best score first within each cell; stable so ties keep the earliest position (deterministic).
+    order = np.lexsort((-score, ids))
+    ids_sorted = ids[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = ids_sorted[1:] != ids_sorted[:-1]
+    keep = order[first]
+    return ids[keep], xy[keep], score[keep]
+
+
+def one_to_one(i0: np.ndarray, i1: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Indices of matches kept so each keypoint is used at most once: best per image-0 keypoint, then per image-1."""
+    order = np.argsort(-score, kind="stable")
+    _, u0 = np.unique(i0[order], return_index=True)
+    cand = order[np.sort(u0)]
+    _, u1 = np.unique(i1[cand], return_index=True)
+    return np.sort(cand[np.sort(u1)])
+
+
+def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px: float) -> dict[str, int]:
+    """Build ``keypoints.h5`` from ``matches.h5``; return the number of keypoints and kept matches."""
+    per_image_xy: dict[str, list[np.ndarray]] = defaultdict(list)
+    per_image_score: dict[str, list[np.ndarray]] = defaultdict(list)
+    raw = read_all_matches(matches_path, pairs)
+    for a, b in pairs:
+        m = raw[(a, b)]
+        per_image_xy[a].append(m["keypoints0"])
+        per_image_xy[b].append(m["keypoints1"])
+        per_image_score[a].append(m["confidence"])
+        per_image_score[b].append(m["confidence"])
+
+    cells: dict[str, np.ndarray] = {}
+    keypoints: dict[str, np.ndarray] = {}
+    scores: dict[str, np.ndarray] = {}
+    for name in sorted(per_image_xy):
+        xy = np.concatenate(per_image_xy[name]).astype(np.float64)
+        sc = np.concatenate(per_image_score[name]).astype(np.float64)
+        cells[name], kp, s = merge_image_keypoints(xy, sc, cell_px)
+        keypoints[name], scores[name] = kp.astype(np.float32), s.astype(np.float32)
+
+    n_matches = 0
+    with atomic_path(out_path, suffix=".h5") as tmp, h5py.File(tmp, "w") as fh:
+        fh.attrs["cell_px"] = cell_px
+        for name in sorted(keypoints):
+            fh.create_dataset(f"keypoints/{name}", data=keypoints[name])
+            fh.create_dataset(f"scores/{name}", data=scores[name])
+        for a, b in tqdm(pairs, desc="merge", unit="pair", leave=False):
+            m = raw[(a, b)]
+            if len(m["confidence"]) == 0:
+                idx = np.zeros((0, 2), np.uint32)
+                sc = np.zeros(0, np.float32)
+            else:
+                i0 = np.searchsorted(cells[a], _cells(m["keypoints0"].astype(np.float64), cell_px))
+                i1 = np.searchsorted(cells[b], _cells(m["keypoints1"].astype(np.float64), cell_px))
+                keep = one_to_one(i0, i1, m["confidence"])
+                idx = np.stack([i0[keep], i1[keep]], axis=1).astype(np.uint32)
+                sc = m["confidence"][keep].astype(np.float32)
+            fh.create_dataset(f"matches/{a}/{b}", data=idx)
+            fh.create_dataset(f"match_scores/{a}/{b}", data=sc)
+            n_matches += len(idx)
+    return {"keypoints": int(sum(len(k) for k in keypoints.values())), "matches": n_matches}
+
+
+def read_keypoints(path: Path) -> dict[str, np.ndarray]:
+    """All merged keypoints, by image name."""
+    with h5py.File(path, "r") as fh:
+        if "keypoints" not in fh:
+            return {}
+        return {name: fh["keypoints"][name][()] for name in fh["keypoints"]}
+
+
+def read_merged_matches(path: Path, a: str, b: str) -> np.ndarray:
+    """One pair's merged matches as uint32 (M, 2) keypoint indices (empty when absent)."""
+    with h5py.File(path, "r") as fh:
+        key = f"matches/{a}/{b}"
+        return fh[key][()] if key in fh else np.zeros((0, 2), np.uint32)

@@ -1,0 +1,236 @@
+"""Finding the scenes of an input folder: Kaggle IMC2023 / IMC2024 layouts or a plain folder of images.
+
+The result lists every scene with its image folder and the submission rows it must produce; when
+``DIR/sample_submission.csv`` exists it decides the rows and their order.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pipeline.images import IMAGE_EXTENSIONS, list_images
+
+logger = logging.getLogger(__name__)
+
+SUBMISSION_COLUMNS = ["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"]
+
+
+class LayoutError(ValueError):
+    """The input folder matches no supported layout, or its sample_submission.csv is malformed."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One expected submission row: its ``image_path`` as written, and the image file it names."""
+
+    image_path: str
+    dataset: str
+    scene: str
+    name: str  # file name inside the scene's images/ folder
+
+
+@dataclass
+class SceneInput:
+    """One scene to reconstruct: where its images are and which rows it owes the submission."""
+
+    dataset: str
+    scene: str
+    image_dir: Path
+    rows: list[Row] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+
+    @property
+    def key(self) -> str:
+        """``dataset/scene``, as used by ``--scenes`` and in summaries."""
+        return f"{self.dataset}/{self.scene}"
+
+    @property
+    def names(self) -> list[str]:
+        """Image file names to reconstruct (every file found, plus rows naming missing files)."""
+        return sorted({r.name for r in self.rows})
+
+
+@dataclass
+class DataLayout:
+    """What ``detect_layout`` found: the layout kind, the split used, scenes and rows in order."""
+
+    kind: str  # "imc2023" | "imc2024" | "folder"
+    root: Path
+    split: str | None
+    scenes: list[SceneInput]
+    rows: list[Row]
+    sample_submission: Path | None = None
+
+    def describe(self) -> str:
+        """A one-line description for the log."""
+        where = f"{self.root}/{self.split}" if self.split else str(self.root)
+        src = f", rows from {self.sample_submission.name}" if self.sample_submission else ""
+        return f"{self.kind} layout in {where}: {len(self.scenes)} scene(s), {len(self.rows)} image(s){src}"
+
+
+def _has_images(folder: Path) -> bool:
+    return folder.is_dir() and any(p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS for p in folder.iterdir())
+
+
+def _subdirs(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def _split_kind(split_dir: Path) -> str | None:
+    """Classify a train/ or test/ folder: imc2024 (scene/images), imc2023 (dataset/scene/images), imc2025 (flat)."""
+    children = _subdirs(split_dir)
+    if any((c / "images").is_dir() for c in children):
+        return "imc2024"
+    if any((g / "images").is_dir() for c in children for g in _subdirs(c)):
+        return "imc2023"
+    if any(_has_images(c) for c in children):
+        return "imc2025"
+    return None
+
+
+def _scene_dirs(split_dir: Path, kind: str) -> list[tuple[str, str, Path]]:
+    if kind == "imc2024":
+        return [(c.name, c.name, c) for c in _subdirs(split_dir)]
+    return [(d.name, s.name, s) for d in _subdirs(split_dir) for s in _subdirs(d)]
+
+
+def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
+    """Read (image_path, dataset, scene) rows of an IMC2023/2024 sample_submission.csv, checking its columns."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            columns = reader.fieldnames or []
+            if "image_id" in columns and "image" in columns:
+                raise LayoutError(f"{path}: this is an IMC2025 sample submission (image_id, image columns); IMC2025 is not supported yet")
+            missing = [c for c in ("image_path", "dataset", "scene") if c not in columns]
+            if missing:
+                raise LayoutError(
+                    f"{path}: malformed sample submission: missing column(s) {', '.join(missing)}; "
+                    f"found {', '.join(columns) or 'no header'}; expected {','.join(SUBMISSION_COLUMNS)}"
+                )
+            rows = []
+            for lineno, rec in enumerate(reader, start=2):
+                vals = (rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or "")
+                if not all(v.strip() for v in vals):
+                    raise LayoutError(f"{path}: malformed sample submission: line {lineno} has an empty image_path, dataset or scene")
+                rows.append(tuple(v.strip() for v in vals))
+    except UnicodeDecodeError:
+        raise LayoutError(f"{path}: malformed sample submission: not a UTF-8 text CSV") from None
+    except csv.Error as exc:
+        raise LayoutError(f"{path}: malformed sample submission: {exc}") from None
+    if not rows:
+        raise LayoutError(f"{path}: sample submission has a header but no rows")
+    return rows
+
+
+def _choose_split(root: Path, split: str | None, sample: Path | None) -> str:
+    splits = [s for s in ("test", "train") if (root / s).is_dir()]
+    if split:
+        if split not in splits:
+            raise LayoutError(f"{root}: no {split}/ folder (found: {', '.join(splits) or 'none'})")
+        return split
+    if sample is not None and "test" in splits:
+        return "test"
+    for s in splits:
+        if _split_kind(root / s):
+            return s
+    return splits[0]
+
+
+def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] | None = None) -> DataLayout:
+    """Detect the layout of ``root`` and list its scenes and expected submission rows.
+
+    ``split`` forces train/ or test/ (default: test/ when a sample submission exists, else the first
+    split with scenes); ``scenes`` keeps only these ``dataset/scene`` (or ``scene``) names.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise LayoutError(f"{root}: input folder does not exist")
+    sample = root / "sample_submission.csv"
+    sample = sample if sample.is_file() else None
+
+    if (root / "train").is_dir() or (root / "test").is_dir():
+        split = _choose_split(root, split, sample)
+        kind = _split_kind(root / split)
+        if kind is None:
+            raise LayoutError(
+                f"{root / split}: no scenes found: expected {split}/<dataset>/<scene>/images/* (IMC2023) "
+                f"or {split}/<scene>/images/* (IMC2024)"
+            )
+        if kind == "imc2025":
+            raise LayoutError(
+                f"{root / split}: looks like the IMC2025 layout ({split}/<dataset>/*.png, scenes mixed in flat "
+                "folders); IMC2025 scene clustering is not supported yet (planned)"
+            )
+        found = _scene_dirs(root / split, kind)
+        layout = _build(kind, root, split, found, sample)
+    elif _has_images(root) or _has_images(root / "images"):
+        folder = root if _has_images(root) else root / "images"
+        name = root.resolve().name
+        layout = _build("folder", root, None, [(name, name, folder.parent if folder.name == "images" else folder)], sample)
+    else:
+        raise LayoutError(
+            f"{root}: no supported layout found: expected train/ or test/ with <dataset>/<scene>/images/ "
+            "(IMC2023) or <scene>/images/ (IMC2024), or a folder of images"
+        )
+    if scenes:
+        wanted = set(scenes)
+        keep = [s for s in layout.scenes if s.key in wanted or s.scene in wanted]
+        unknown = wanted - {s.key for s in keep} - {s.scene for s in keep}
+        if unknown:
+            raise LayoutError(f"{root}: unknown scene(s) {', '.join(sorted(unknown))}; found {', '.join(s.key for s in layout.scenes)}")
+        layout.scenes = keep
+        keys = {s.key for s in keep}
+        layout.rows = [r for r in layout.rows if f"{r.dataset}/{r.scene}" in keys]
+    return layout
+
+
+def _image_dir(kind: str, scene_dir: Path) -> Path:
+    return scene_dir if kind == "folder" else scene_dir / "images"
+
+
+def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str, Path]], sample: Path | None) -> DataLayout:
+    scenes: dict[tuple[str, str], SceneInput] = {}
+    for dataset, scene, scene_dir in found:
+        s = SceneInput(dataset, scene, _image_dir(kind, scene_dir))
+        if not s.image_dir.is_dir():
+            s.problems.append(f"{s.image_dir}: missing images/ folder")
+        scenes[(dataset, scene)] = s
+
+    rows: list[Row] = []
+    if sample is not None:
+        for image_path, dataset, scene in read_sample_submission(sample):
+            s = scenes.get((dataset, scene))
+            if s is None:
+                if kind == "folder":
+                    raise LayoutError(f"{sample}: row for {dataset}/{scene} but the input is one folder of images")
+                base = root / split if kind == "imc2023" else root / split
+                scene_dir = base / dataset / scene if kind == "imc2023" else base / scene
+                s = SceneInput(dataset, scene, _image_dir(kind, scene_dir))
+                s.problems.append(f"{scene_dir}: scene folder named in {sample.name} does not exist")
+                scenes[(dataset, scene)] = s
+            row = Row(image_path, dataset, scene, Path(image_path).name)
+            s.rows.append(row)
+            rows.append(row)
+    else:
+        for (dataset, scene), s in scenes.items():
+            if not s.image_dir.is_dir():
+                continue
+            for path in list_images(s.image_dir):
+                if kind == "imc2023":
+                    image_path = f"{dataset}/{scene}/images/{path.name}"
+                elif kind == "imc2024":
+                    image_path = f"{split}/{scene}/images/{path.name}"
+                else:
+                    image_path = path.name
+                row = Row(image_path, dataset, scene, path.name)
+                s.rows.append(row)
+                rows.append(row)
+    for s in scenes.values():
+        if s.image_dir.is_dir() and not s.rows:
+            s.problems.append(f"{s.image_dir}: empty scene (no images)")
+    ordered = [scenes[k] for k in sorted(scenes)]
+    return DataLayout(kind, root, split, ordered, rows, sample)

@@ -1,0 +1,113 @@
+"""OpenCV SIFT / RootSIFT features with mutual-nearest-neighbour and ratio-test matching."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from pipeline.images import to_gray
+
+default_conf: dict[str, Any] = {
+    "max_size": 1600,  # longest side the image is downscaled to before detection (None: as is)
+    "max_keypoints": 8000,
+    "root_sift": True,
+    "ratio": 0.85,
+    "mutual": True,
+    "contrast_threshold": 0.02,
+}
+
+
+@dataclass
+class SiftFeatures:
+    """Keypoints (x, y in original pixels, pixel centres at integers) and descriptors of one image."""
+
+    keypoints: np.ndarray  # float32 (N, 2)
+    descriptors: np.ndarray  # float32 (N, 128)
+
+
+def resize_longest(image: np.ndarray, max_size: int | None) -> tuple[np.ndarray, float, float]:
+    """Downscale so the longest side is at most ``max_size``; return the image and x/y scale factors.
+
+    The factors map a resized pixel centre back with ``x_orig = (x + 0.5) * sx - 0.5``.
+    """
+    h, w = image.shape[:2]
+    if not max_size or max(h, w) <= max_size:
+        return image, 1.0, 1.0
+    scale = max_size / float(max(h, w))
+    nw, nh = max(1, round(w * scale)), max(1, round(h * scale))
+    resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    return resized, w / nw, h / nh
+
+
+class SiftMatcher:
+    """SIFT (optionally RootSIFT) matcher; ``extract`` + ``match_features`` let callers cache features."""
+
+    name = "sift"
+
+    def __init__(self, **conf: Any) -> None:
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise ValueError(f"unknown SIFT options {sorted(unknown)}; known: {sorted(default_conf)}")
+        self.conf = {**default_conf, **conf}
+        self._sift = cv2.SIFT_create(
+            nfeatures=int(self.conf["max_keypoints"]), contrastThreshold=float(self.conf["contrast_threshold"])
+        )
+
+    def signature(self) -> dict:
+        """Settings that change the matches (used as the cache key of the matches file)."""
+        return {"name": self.name, **self.conf}
+
+    def extract(self, image: np.ndarray) -> SiftFeatures:
+        """Detect keypoints and compute (Root)SIFT descriptors, in original-image coordinates."""
+        gray, sx, sy = resize_longest(to_gray(image), self.conf["max_size"])
+        kps, desc = self._sift.detectAndCompute(gray, None)
+        if desc is None or not kps:
+            return SiftFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+        xy = np.array([kp.pt for kp in kps], dtype=np.float64)
+        # cv2 can return the same location twice (two orientations); keep the first of each.
+        _, first = np.unique(np.round(xy, 3), axis=0, return_index=True)
+        first.sort()
+        xy, desc = xy[first], desc[first].astype(np.float32)
+        xy[:, 0] = (xy[:, 0] + 0.5) * sx - 0.5
+        xy[:, 1] = (xy[:, 1] + 0.5) * sy - 0.5
+        if self.conf["root_sift"]:
+            desc /= np.abs(desc).sum(axis=1, keepdims=True) + 1e-8
+            desc = np.sqrt(desc)
+        return SiftFeatures(xy.astype(np.float32), desc)
+
+    def match_features(self, f0: SiftFeatures, f1: SiftFeatures) -> dict[str, np.ndarray]:
+        """Match two feature sets: ratio test on L2 distances, optionally mutual nearest neighbours.
+
+        Descriptors are unit-normalised, so distances come from one matrix product (torch, BLAS).
+        """
+        if len(f0.keypoints) < 2 or len(f1.keypoints) < 2:
+            return {
+                "keypoints0": np.zeros((0, 2), np.float32),
+                "keypoints1": np.zeros((0, 2), np.float32),
+                "confidence": np.zeros((0,), np.float32),
+            }
+        import torch
+
+        with torch.inference_mode():
+            d0 = torch.nn.functional.normalize(torch.from_numpy(f0.descriptors), dim=1)
+            d1 = torch.nn.functional.normalize(torch.from_numpy(f1.descriptors), dim=1)
+            sim = d0 @ d1.T
+            top = sim.topk(2, dim=1)
+            dist = (2.0 - 2.0 * top.values).clamp_min(0.0).sqrt()
+            ratio = dist[:, 0] / dist[:, 1].clamp_min(1e-12)
+            idx1 = top.indices[:, 0]
+            keep = ratio < float(self.conf["ratio"])
+            if self.conf["mutual"]:
+                nn10 = sim.argmax(dim=0)
+                keep &= nn10[idx1] == torch.arange(len(idx1))
+            i0 = torch.nonzero(keep).squeeze(1).numpy()
+            i1 = idx1[keep].numpy()
+            conf = (1.0 - ratio[keep]).numpy().astype(np.float32)
+        return {"keypoints0": f0.keypoints[i0], "keypoints1": f1.keypoints[i1], "confidence": conf}
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+        """Match two images (numpy uint8 gray or RGB); keypoints are in original pixels."""
+        return self.match_features(self.extract(image0), self.extract(image1))

@@ -1,0 +1,388 @@
+"""The reconstruction pipeline, scene by scene: IMC data or a folder of images in, COLMAP models and
+an IMC submission out.
+
+Per scene, in ``WORK/<dataset>/<scene>/``: ``images.json`` -> ``pairs.txt`` -> ``matches-<matcher>-<hash>.h5``
+-> ``keypoints.h5`` -> ``verified.h5`` -> ``database.db`` -> ``sparse/<k>/``, each skipped when it is
+already complete for the same settings. The submission is rewritten (atomically) after every scene,
+so an interrupted run always leaves a valid file with every expected row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import random
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from collections.abc import Iterator
+
+import numpy as np
+
+from pipeline import stages
+from pipeline.atomic import write_text_atomic
+from pipeline.config import ConfigError, config_hash, load_config, save_config
+from pipeline.database import CameraPrior, write_database
+from pipeline.images import ImageError, exif_focal_pixels, image_size
+from pipeline.keypoints import merge_matches, read_keypoints
+from pipeline.layout import DataLayout, LayoutError, SceneInput, detect_layout
+from pipeline.mapping import best_model, load_models, poses_by_name, run_mapping
+from pipeline.match_pairs import match_pairs
+from pipeline.matchers import load_matcher
+from pipeline.matchers.base import Matcher
+from pipeline.pairs import read_pairs, select_pairs, write_pairs
+from pipeline.submission import Pose, write_submission
+from pipeline.verification import read_verified, verify_pairs
+
+logger = logging.getLogger(__name__)
+
+STAGES = ("images", "pairs", "matches", "keypoints", "verification", "database", "mapping")
+
+
+@dataclass
+class SceneResult:
+    """What happened to one scene: counts, per-stage time and status, registered poses, problems."""
+
+    key: str
+    images: int = 0
+    valid_images: int = 0
+    pairs: int = 0
+    pairs_matched: int = 0
+    pairs_verified: int = 0
+    registered: int = 0
+    models: int = 0
+    best_model: int | None = None
+    times: dict[str, float] = field(default_factory=dict)
+    status: dict[str, str] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+    error: str | None = None
+    poses: dict[str, Pose] = field(default_factory=dict, repr=False)
+
+    def to_json(self) -> dict:
+        """A JSON-serialisable summary (without the poses)."""
+        d = asdict(self)
+        d.pop("poses")
+        return d
+
+
+class MatcherProvider:
+    """Builds the configured matcher once, on first use, falling back to SIFT when TopicFM weights are missing."""
+
+    def __init__(self, config: dict) -> None:
+        self.config = config
+        self._matcher: Matcher | None = None
+        self.fallback: str | None = None
+
+    def get(self) -> Matcher:
+        """The matcher for this run."""
+        if self._matcher is None:
+            self._matcher = self._build()
+        return self._matcher
+
+    def _build(self) -> Matcher:
+        conf = self.config["matcher"]
+        name = conf["name"]
+        if name == "topicfm":
+            tconf = dict(conf["topicfm"])
+            weights = Path(str(tconf.get("weights") or ""))
+            if not weights.is_file():
+                self.fallback = (
+                    f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
+                    "falling back to SIFT"
+                )
+                logger.warning("!" * 80)
+                logger.warning("!!! %s", self.fallback)
+                logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
+                logger.warning("!" * 80)
+                return load_matcher("sift", **conf["sift"])
+            if tconf.get("device") == "auto":
+                import torch
+
+                tconf["device"] = "cuda" if torch.cuda.is_available() else "cpu"
+            return load_matcher("topicfm", **tconf)
+        if name == "sift":
+            return load_matcher("sift", **conf["sift"])
+        return load_matcher(name, **conf.get(name, {}))
+
+
+@contextlib.contextmanager
+def _timed(result: SceneResult, stage: str) -> Iterator[None]:
+    """Add the elapsed time of the ``with`` block to ``result.times[stage]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        result.times[stage] = round(result.times.get(stage, 0.0) + time.perf_counter() - t0, 3)
+
+
+def _image_priors(scene: SceneInput, conf: dict, result: SceneResult) -> dict[str, CameraPrior]:
+    priors = {}
+    for name in scene.names:
+        path = scene.image_dir / name
+        try:
+            w, h = image_size(path)
+        except ImageError as exc:
+            result.problems.append(str(exc))
+            logger.error("%s: %s", scene.key, exc)
+            continue
+        focal = exif_focal_pixels(path, w, h)
+        priors[name] = CameraPrior(w, h, focal or float(conf["focal_prior"]) * max(w, h), focal is not None)
+    return priors
+
+
+def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider, stop_after: str | None = None) -> SceneResult:
+    """Run every stage of one scene in ``work`` (resuming from what is cached); never raises for bad input."""
+    result = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems))
+    for p in scene.problems:
+        logger.error("%s: %s", scene.key, p)
+    if not scene.image_dir.is_dir() or not scene.names:
+        return result
+    work.mkdir(parents=True, exist_ok=True)
+
+    with _timed(result, "images"):
+        priors = _image_priors(scene, config["cameras"], result)
+        write_text_atomic(work / "images.json", json.dumps({n: asdict(p) for n, p in priors.items()}, indent=1, sort_keys=True))
+    result.valid_images = len(priors)
+    names = sorted(priors)
+    if len(names) < 2:
+        msg = f"{scene.image_dir}: {len(names)} usable image(s); at least 2 are needed to reconstruct"
+        result.problems.append(msg)
+        logger.error("%s: %s", scene.key, msg)
+        return result
+    if stop_after == "images":
+        return result
+
+    # Pairs
+    pairs_path = work / "pairs.txt"
+    pairs_key = config_hash(names, config["pairs"])
+    with _timed(result, "pairs"):
+        if stages.is_done(pairs_path, pairs_key):
+            pairs, result.status["pairs"] = read_pairs(pairs_path), "cached"
+        else:
+            pairs, counts = select_pairs(scene.image_dir, names, config["pairs"])
+            write_pairs(pairs_path, pairs)
+            stages.mark_done(pairs_path, pairs_key, counts=counts)
+            result.status["pairs"] = "computed"
+    result.pairs = len(pairs)
+    if stop_after == "pairs":
+        return result
+
+    # Matches
+    matcher = matchers.get()
+    signature = matcher.signature()
+    matches_path = work / f"matches-{matcher.name}-{config_hash(signature)}.h5"
+    with _timed(result, "matches"):
+        counts = match_pairs(matcher, scene.image_dir, pairs, matches_path)
+    result.status["matches"] = "cached" if counts["matched"] == 0 and counts["failed"] == 0 else "computed"
+    result.pairs_matched = len(pairs) - counts["failed"]
+    if stop_after == "matches":
+        return result
+
+    # Merged keypoints
+    kp_path = work / "keypoints.h5"
+    kp_key = config_hash(pairs_key, signature, config["merge"])
+    with _timed(result, "keypoints"):
+        if stages.is_done(kp_path, kp_key):
+            result.status["keypoints"] = "cached"
+        else:
+            info = merge_matches(matches_path, pairs, kp_path, float(config["merge"]["cell_px"]))
+            stages.mark_done(kp_path, kp_key, **info)
+            result.status["keypoints"] = "computed"
+    if stop_after == "keypoints":
+        return result
+
+    # Verification
+    ver_path = work / "verified.h5"
+    ver_key = config_hash(kp_key, config["verification"], config["run"]["seed"])
+    with _timed(result, "verification"):
+        if stages.is_done(ver_path, ver_key):
+            result.status["verification"] = "cached"
+        else:
+            info = verify_pairs(kp_path, pairs, ver_path, config["verification"], seed=int(config["run"]["seed"]))
+            stages.mark_done(ver_path, ver_key, **info)
+            result.status["verification"] = "computed"
+        verified = read_verified(ver_path)
+    result.pairs_verified = len(verified)
+    if stop_after == "verification":
+        return result
+
+    # Database
+    db_path = work / "database.db"
+    cam = config["cameras"]
+    db_key = config_hash(ver_key, cam, {n: asdict(p) for n, p in priors.items()})
+    with _timed(result, "database"):
+        if stages.is_done(db_path, db_key):
+            result.status["database"] = "cached"
+        else:
+            import h5py
+
+            keypoints = read_keypoints(kp_path)
+            with h5py.File(kp_path, "r") as fh:
+                raw = {(a, b): fh[f"matches/{a}/{b}"][()] for a, b in pairs if f"matches/{a}/{b}" in fh}
+            info = write_database(db_path, priors, keypoints, raw, verified, cam["model"], bool(cam["shared"]))
+            stages.mark_done(db_path, db_key, **info)
+            result.status["database"] = "computed"
+    if stop_after == "database":
+        return result
+
+    # Mapping
+    sparse = work / "sparse"
+    map_key = config_hash(db_key, config["mapping"])
+    with _timed(result, "mapping"):
+        if stages.is_done(sparse, map_key):
+            models = load_models(sparse)
+            result.status["mapping"] = "cached"
+        else:
+            if not verified:
+                models = {}
+                sparse.mkdir(exist_ok=True)
+            else:
+                models = run_mapping(db_path, scene.image_dir, sparse, config["mapping"])
+            stages.mark_done(sparse, map_key, models={k: m.num_reg_images() for k, m in models.items()})
+            result.status["mapping"] = "computed"
+    result.models = len(models)
+    result.best_model = best_model(models)
+    if result.best_model is not None:
+        result.poses = poses_by_name(models[result.best_model])
+        result.registered = len(result.poses)
+    else:
+        result.problems.append("no model could be reconstructed")
+    return result
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy, OpenCV and torch (when loaded) so runs are repeatable."""
+    import sys
+
+    import cv2
+
+    random.seed(seed)
+    np.random.seed(seed)
+    cv2.setRNGSeed(seed)
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(seed)
+
+
+@dataclass
+class RunSummary:
+    """Everything a run did: the layout found, the matcher used (and any fallback), per-scene results."""
+
+    layout: str
+    matcher: str
+    matcher_fallback: str | None
+    submission: str
+    scenes: list[SceneResult]
+    total_time: float = 0.0
+
+    def to_json(self) -> dict:
+        """A JSON-serialisable form for ``summary.json``."""
+        return {
+            "layout": self.layout,
+            "matcher": self.matcher,
+            "matcher_fallback": self.matcher_fallback,
+            "submission": self.submission,
+            "total_time": round(self.total_time, 3),
+            "scenes": [s.to_json() for s in self.scenes],
+        }
+
+    def table(self) -> str:
+        """The per-scene summary as a Markdown table."""
+        head = "| scene | images | pairs | matched | verified | registered | " + " | ".join(STAGES) + " | notes |"
+        sep = "|" + "---|" * (8 + len(STAGES))
+        lines = [head, sep]
+        for s in self.scenes:
+            times = " | ".join(f"{s.times[k]:.1f}s" if k in s.times else "-" for k in STAGES)
+            note = s.error or ("; ".join(s.problems[:2]) if s.problems else "")
+            lines.append(
+                f"| {s.key} | {s.images} | {s.pairs} | {s.pairs_matched} | {s.pairs_verified} | "
+                f"{s.registered}/{s.images} | {times} | {note} |"
+            )
+        return "\n".join(lines)
+
+
+def run(
+    data: str | Path,
+    out: str | Path,
+    config: dict,
+    work: str | Path = "work",
+    scenes: list[str] | None = None,
+    split: str | None = None,
+    stop_after: str | None = None,
+) -> RunSummary:
+    """Reconstruct every scene of ``data`` and write the submission ``out``; see the module docstring."""
+    t0 = time.perf_counter()
+    work, out = Path(work), Path(out)
+    layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
+    logger.info("found %s", layout.describe())
+    work.mkdir(parents=True, exist_ok=True)
+    save_config(config, work / "config.yaml")
+    seed_everything(int(config["run"]["seed"]))
+    try:
+        import pycolmap
+
+        pycolmap.logging.minloglevel = int(config["run"].get("colmap_log_level", 2))
+    except AttributeError:  # pragma: no cover - older pycolmap
+        pass
+    matchers = MatcherProvider(config)
+    poses: dict[tuple[str, str, str], Pose] = {}
+    results = []
+    write_submission(out, layout.rows, poses)
+    for scene in layout.scenes:
+        logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
+        try:
+            res = reconstruct_scene(scene, work / scene.dataset / scene.scene, config, matchers, stop_after)
+        except Exception as exc:  # one broken scene must not cost the others their rows
+            logger.error("scene %s failed: %s", scene.key, exc)
+            logger.debug("%s", traceback.format_exc())
+            res = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems), error=f"{type(exc).__name__}: {exc}")
+        results.append(res)
+        for name, pose in res.poses.items():
+            poses[(scene.dataset, scene.scene, name)] = pose
+        write_submission(out, layout.rows, poses)
+        logger.info("scene %s: %d/%d registered (%s)", scene.key, res.registered, res.images,
+                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
+    matcher_name = matchers._matcher.name if matchers._matcher is not None else config["matcher"]["name"]
+    summary = RunSummary(layout.describe(), matcher_name, matchers.fallback, str(out), results, time.perf_counter() - t0)
+    write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``reconstruct`` command's options."""
+    p = argparse.ArgumentParser(
+        prog="python -m pipeline reconstruct",
+        description="Reconstruct IMC2023/IMC2024 scenes or a folder of images and write an IMC submission.",
+    )
+    p.add_argument("--data", required=True, type=Path, help="competition root (train/, test/) or a folder of images")
+    p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
+    p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
+    p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
+    p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
+    p.add_argument("--scenes", nargs="+", metavar="DATASET/SCENE", help="only these scenes")
+    p.add_argument("--split", choices=["train", "test"], help="which split to use (default: test when a sample submission exists)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
+    p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
+    return p
+
+
+def cli(argv: list[str]) -> int:
+    """``python -m pipeline reconstruct``: run, then print the per-scene summary table."""
+    args = build_parser().parse_args(argv)
+    overrides = list(args.overrides)
+    if args.matcher:
+        overrides.append(f"matcher.name={args.matcher}")
+    try:
+        config = load_config(args.config, overrides)
+        summary = run(args.data, args.out, config, args.work, args.scenes, args.split, args.stop_after)
+    except (ConfigError, LayoutError) as exc:
+        logger.error("%s", exc)
+        return 2
+    print(summary.table())
+    if summary.matcher_fallback:
+        print(f"\nNOTE: {summary.matcher_fallback}")
+    print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
+    return 0

@@ -1,0 +1,109 @@
+"""End-to-end reconstruction on the synthetic scene and on a real shared scene, with SIFT."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pipeline.config import load_config
+from pipeline.evaluate import evaluate
+from pipeline.reconstruct import run
+from pipeline.synth import make_scene
+
+N_IMAGES = 8
+
+
+def fast_config(*overrides: str) -> dict:
+    """SIFT at the synthetic images' own size, few keypoints: seconds per scene."""
+    return load_config("configs/fast_cpu.yaml", ["matcher.sift.max_keypoints=2000", *overrides])
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    make_scene(root, n_images=N_IMAGES, seed=0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def full_run(synth_root: Path, tmp_path_factory: pytest.TempPathFactory):
+    out = tmp_path_factory.mktemp("run") / "submission.csv"
+    summary = run(synth_root, out, fast_config(), work=out.parent / "work")
+    return summary, out
+
+
+def test_end_to_end_registers_every_image_with_high_maa(synth_root: Path, full_run) -> None:
+    summary, out = full_run
+    (scene,) = summary.scenes
+    assert scene.error is None and not scene.problems
+    assert scene.registered == N_IMAGES
+    assert scene.pairs == N_IMAGES * (N_IMAGES - 1) // 2
+    assert scene.pairs_verified >= N_IMAGES - 1
+    labels = synth_root / "train" / "train_labels.csv"
+    thresholds = synth_root / "train" / "train_thresholds.csv"
+    result = evaluate(labels, thresholds, out, metric="imc2023")
+    assert result["mean"] >= 0.9, result
+    assert evaluate(labels, thresholds, out, metric="imc2024")["mean"] >= 0.9
+    lines = out.read_text().splitlines()
+    assert lines[0] == "image_path,dataset,scene,rotation_matrix,translation_vector"
+    assert len(lines) == 1 + N_IMAGES
+
+
+def test_every_stage_leaves_its_file(full_run) -> None:
+    summary, out = full_run
+    work = out.parent / "work" / "synthetic" / "box-scene"
+    for name in ("images.json", "pairs.txt", "keypoints.h5", "verified.h5", "database.db", "sparse/0/images.bin"):
+        assert (work / name).exists(), name
+    assert len(list(work.glob("matches-sift-*.h5"))) == 1
+    assert (out.parent / "work" / "config.yaml").exists()
+    assert (out.parent / "work" / "summary.json").exists()
+
+
+def test_resume_after_matching_gives_same_submission_without_rematching(synth_root: Path, full_run, tmp_path: Path) -> None:
+    _, reference = full_run
+    out, work = tmp_path / "sub.csv", tmp_path / "work"
+    first = run(synth_root, out, fast_config(), work=work, stop_after="matches")
+    assert first.scenes[0].status["matches"] == "computed"
+    assert first.scenes[0].registered == 0
+    (matches_file,) = (work / "synthetic" / "box-scene").glob("matches-*.h5")
+    mtime = matches_file.stat().st_mtime_ns
+    second = run(synth_root, out, fast_config(), work=work)
+    assert second.scenes[0].status["matches"] == "cached"
+    assert second.scenes[0].status["keypoints"] == "computed"
+    assert matches_file.stat().st_mtime_ns == mtime
+    assert out.read_bytes() == reference.read_bytes()
+    third = run(synth_root, out, fast_config(), work=work)
+    assert set(third.scenes[0].status.values()) == {"cached"}
+
+
+def test_two_runs_give_byte_identical_submissions(synth_root: Path, full_run, tmp_path: Path) -> None:
+    _, reference = full_run
+    out = tmp_path / "again.csv"
+    run(synth_root, out, fast_config(), work=tmp_path / "work")
+    assert out.read_bytes() == reference.read_bytes()
+
+
+def test_changed_setting_reruns_downstream_stages_only(synth_root: Path, full_run, tmp_path: Path) -> None:
+    _, reference = full_run
+    work = reference.parent / "work"
+    copy = tmp_path / "work"
+    shutil.copytree(work, copy)
+    summary = run(synth_root, tmp_path / "sub.csv", fast_config("verification.threshold_px=1.5"), work=copy)
+    status = summary.scenes[0].status
+    assert status["matches"] == "cached" and status["keypoints"] == "cached"
+    assert status["verification"] == "computed" and status["mapping"] == "computed"
+
+
+def test_fountain_p11_all_images_registered_with_sift(imc_train: Path, tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "train").symlink_to(imc_train)
+    config = load_config("configs/fast_cpu.yaml", ["matcher.sift.max_size=1024", "matcher.sift.max_keypoints=4000"])
+    out = tmp_path / "sub.csv"
+    summary = run(data, out, config, work=tmp_path / "work", scenes=["strecha/fountain-P11"])
+    (scene,) = summary.scenes
+    assert scene.registered == 11, scene
+    result = evaluate(imc_train / "train_labels.csv", imc_train / "train_thresholds.csv", out, metric="imc2023", allow_missing=True)
+    assert result["scenes"]["strecha/fountain-P11"] >= 0.8

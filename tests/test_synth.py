@@ -1,0 +1,279 @@
+"""Tests of ``pipeline.synth``: IMC2023 layout, exact geometry, determinism, reconstructability, covisibility."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from pipeline import synth
+from pipeline.cli import main as pipeline_main
+
+# The column lists of the shared IMC2023 train files (../shared/data/imc/train), hardcoded on purpose.
+IMC_LABEL_COLUMNS = ["dataset", "scene", "image_path", "rotation_matrix", "translation_vector"]
+IMC_THRESHOLD_COLUMNS = [
+    "dataset", "scene", "thresholds", "rotation_thresholds_deg", "translation_thresholds_m", "rig_radius_m",
+]
+IMC_CALIBRATION_COLUMNS = ["dataset", "scene", "image_path", "calibration_matrix", "width", "height"]
+
+
+@pytest.fixture(scope="module")
+def scene12(tmp_path_factory: pytest.TempPathFactory) -> synth.SynthScene:
+    """The default 12-image scene, rendered once for the module through the command line."""
+    out = tmp_path_factory.mktemp("synth12")
+    assert pipeline_main(["synth", "--out", str(out), "--images", "12", "--seed", "0"]) == 0
+    return synth.load_scene(out)
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def _floats(text: str) -> np.ndarray:
+    return np.array([float(x) for x in text.split(";")])
+
+
+def _labels(scene: synth.SynthScene) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(K, R, t) by image file name, parsed from the CSV files on disk."""
+    _, labels = _read_csv(scene.labels_csv)
+    _, calib = _read_csv(scene.calibration_csv)
+    K = {Path(r["image_path"]).name: _floats(r["calibration_matrix"]).reshape(3, 3) for r in calib}
+    return {
+        Path(r["image_path"]).name: (K[Path(r["image_path"]).name], _floats(r["rotation_matrix"]).reshape(3, 3),
+                                     _floats(r["translation_vector"]))
+        for r in labels
+    }
+
+
+def _sift(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    keypoints, descriptors = cv2.SIFT_create(nfeatures=4000).detectAndCompute(gray, None)
+    return np.array([k.pt for k in keypoints], np.float64), descriptors
+
+
+def _match(desc_a: np.ndarray, desc_b: np.ndarray, ratio: float = 0.8) -> np.ndarray:
+    """Mutual nearest neighbours passing the ratio test, as (M, 2) index pairs."""
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    forward = matcher.knnMatch(desc_a, desc_b, k=2)
+    backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(desc_b, desc_a, k=1) if m}
+    pairs = [
+        (m[0].queryIdx, m[0].trainIdx)
+        for m in forward
+        if len(m) == 2 and m[0].distance < ratio * m[1].distance and backward.get(m[0].trainIdx) == m[0].queryIdx
+    ]
+    return np.array(pairs, np.int64).reshape(-1, 2)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def _sampson_px(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
+    """Square root of the Sampson error (pixels) of correspondences xa <-> xb under x_b^T F x_a = 0."""
+    ha = np.column_stack([xa, np.ones(len(xa))])
+    hb = np.column_stack([xb, np.ones(len(xb))])
+    Fa, Ftb = ha @ F.T, hb @ F
+    num = np.sum(hb * Fa, axis=1) ** 2
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
+    return np.sqrt(num / den)
+
+
+def _relative_rotation_deg(Ra: np.ndarray, Rb: np.ndarray, Ra_gt: np.ndarray, Rb_gt: np.ndarray) -> float:
+    delta = (Rb @ Ra.T) @ (Rb_gt @ Ra_gt.T).T
+    return float(np.degrees(np.arccos(np.clip((np.trace(delta) - 1) / 2, -1, 1))))
+
+
+def _reconstruct(scene: synth.SynthScene, work: Path) -> dict[int, pycolmap.Reconstruction]:
+    """Minimal SIFT -> MAGSAC F -> COLMAP database -> incremental mapping, for the reconstructability check."""
+    features = {name: _sift(path) for name, path in scene.image_paths.items()}
+    width, height = scene.size
+    db_path = work / "database.db"
+    with pycolmap.Database.open(str(db_path)) as db:
+        camera = pycolmap.Camera(model="SIMPLE_RADIAL", width=width, height=height,
+                                 params=[1.2 * max(width, height), width / 2, height / 2, 0.0])
+        camera_id = db.write_camera(camera)
+        ids = {}
+        for name in scene.names:
+            ids[name] = db.write_image(pycolmap.Image(name=name, camera_id=camera_id))
+            db.write_keypoints(ids[name], (features[name][0] + 0.5).astype(np.float32))  # COLMAP pixel origin
+        for i, a in enumerate(scene.names):
+            for b in scene.names[i + 1 :]:
+                matches = _match(features[a][1], features[b][1])
+                if len(matches) < 30:
+                    continue
+                xa = features[a][0][matches[:, 0]] + 0.5
+                xb = features[b][0][matches[:, 1]] + 0.5
+                F, mask = cv2.findFundamentalMat(xa, xb, cv2.USAC_MAGSAC, 1.0, 0.9999, 10000)
+                if F is None or F.shape != (3, 3) or mask.sum() < 30:
+                    continue
+                db.write_matches(ids[a], ids[b], matches.astype(np.uint32))
+                geometry = pycolmap.TwoViewGeometry()
+                geometry.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                geometry.F = F
+                geometry.inlier_matches = matches[mask.ravel() > 0].astype(np.uint32)
+                db.write_two_view_geometry(ids[a], ids[b], geometry)
+    options = pycolmap.IncrementalPipelineOptions(min_model_size=3, random_seed=0, num_threads=2, extract_colors=False)
+    (work / "sparse").mkdir()
+    return pycolmap.incremental_mapping(str(db_path), str(scene.image_dir), str(work / "sparse"), options)
+
+
+def test_layout_and_csv_columns(scene12: synth.SynthScene) -> None:
+    train = scene12.root / "train"
+    images = sorted((train / "synthetic" / "box-scene" / "images").glob("*.png"))
+    assert [p.name for p in images] == [f"{i:04d}.png" for i in range(12)]
+    assert cv2.imread(str(images[0])).shape == (480, 640, 3)
+
+    columns, labels = _read_csv(train / "train_labels.csv")
+    assert columns == IMC_LABEL_COLUMNS
+    assert [r["image_path"] for r in labels] == [f"synthetic/box-scene/images/{i:04d}.png" for i in range(12)]
+    assert all((train / r["image_path"]).is_file() for r in labels)
+    for row in labels:
+        R, t = _floats(row["rotation_matrix"]).reshape(3, 3), _floats(row["translation_vector"])
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) > 0
+        assert t.shape == (3,)
+        name = Path(row["image_path"]).name
+        np.testing.assert_array_equal(R, scene12.R[name])  # full precision round trip
+        np.testing.assert_array_equal(t, scene12.t[name])
+
+    columns, thresholds = _read_csv(train / "train_thresholds.csv")
+    assert columns == IMC_THRESHOLD_COLUMNS
+    assert len(thresholds) == 1
+    row = thresholds[0]
+    radius = float(row["rig_radius_m"])
+    assert radius == pytest.approx(scene12.rig_radius, rel=1e-5)
+    np.testing.assert_allclose(_floats(row["thresholds"]), radius * np.array([0.0025, 0.005, 0.01, 0.02, 0.05, 0.1]),
+                               rtol=1e-5)
+    assert row["rotation_thresholds_deg"] == "1;2;3;4;5;6;7;8;9;10"
+    np.testing.assert_allclose(_floats(row["translation_thresholds_m"]),
+                               np.geomspace(0.01 * radius, 0.2 * radius, 10), rtol=1e-5)
+
+    columns, calib = _read_csv(train / "calibration.csv")
+    assert columns == IMC_CALIBRATION_COLUMNS
+    K = _floats(calib[0]["calibration_matrix"]).reshape(3, 3)
+    assert (calib[0]["width"], calib[0]["height"]) == ("640", "480")
+    assert 1.0 * 640 <= K[0, 0] <= 1.3 * 640 and K[0, 0] == K[1, 1]
+    assert (K[0, 2], K[1, 2]) == (319.5, 239.5)  # image centre with integer pixel centres
+
+
+def test_other_scenes_rows_are_kept(tmp_path: Path) -> None:
+    synth.make_scene(tmp_path, n_images=3, size=(96, 64), scene="a")
+    synth.make_scene(tmp_path, n_images=2, size=(96, 64), scene="b")
+    synth.make_scene(tmp_path, n_images=4, size=(96, 64), scene="a")  # rerun of "a" with more images
+    _, labels = _read_csv(tmp_path / "train" / "train_labels.csv")
+    assert [(r["scene"], Path(r["image_path"]).name) for r in labels] == (
+        [("a", f"{i:04d}.png") for i in range(4)] + [("b", f"{i:04d}.png") for i in range(2)]
+    )
+    _, thresholds = _read_csv(tmp_path / "train" / "train_thresholds.csv")
+    assert [r["scene"] for r in thresholds] == ["a", "b"]
+    with pytest.raises(FileNotFoundError):
+        synth.load_scene(tmp_path)  # two scenes: ambiguous without a name
+    assert synth.load_scene(tmp_path, scene="b").names == ["0000.png", "0001.png"]
+    synth.make_scene(tmp_path, n_images=2, size=(96, 64), scene="a")  # fewer images: stale ones are removed
+    assert sorted(p.name for p in (tmp_path / "train" / "synthetic" / "a" / "images").iterdir()) == [
+        "0000.png", "0001.png"]
+    _, labels = _read_csv(tmp_path / "train" / "train_labels.csv")
+    assert [r["scene"] for r in labels] == ["a", "a", "b", "b"]
+
+
+def test_matches_obey_ground_truth_epipolar_geometry(scene12: synth.SynthScene) -> None:
+    gt = _labels(scene12)
+    for a, b in (("0000.png", "0001.png"), ("0005.png", "0006.png")):
+        (Ka, Ra, ta), (Kb, Rb, tb) = gt[a], gt[b]
+        R_rel = Rb @ Ra.T
+        F = np.linalg.inv(Kb).T @ _skew(tb - R_rel @ ta) @ R_rel @ np.linalg.inv(Ka)
+        (xa, da), (xb, db) = _sift(scene12.image_paths[a]), _sift(scene12.image_paths[b])
+        matches = _match(da, db)
+        assert len(matches) > 300
+        error = _sampson_px(F, xa[matches[:, 0]], xb[matches[:, 1]])
+        assert np.median(error) < 0.5
+        assert np.mean(error < 1.5) > 0.8
+        # A pose that is slightly wrong (0.5 degree of tilt about the camera x axis) must be clearly detected.
+        c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
+        R_bad = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ R_rel
+        F_bad = np.linalg.inv(Kb).T @ _skew(tb - R_bad @ ta) @ R_bad @ np.linalg.inv(Ka)
+        assert np.median(_sampson_px(F_bad, xa[matches[:, 0]], xb[matches[:, 1]])) > 1.0
+
+
+def test_depth_warp_reproduces_neighbour_image(scene12: synth.SynthScene) -> None:
+    """Warping view 1 into view 0 through view 0's exact depth reproduces view 0 pixel for pixel."""
+    a, b = "0000.png", "0001.png"
+    depth, plane_a = synth.render_depth(scene12, a)
+    _, plane_b = synth.render_depth(scene12, b)
+    height, width = depth.shape
+    vs, us = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.linalg.inv(scene12.K[a]) @ np.stack([us.ravel(), vs.ravel(), np.ones(us.size)])
+    finite = np.isfinite(depth.ravel())
+    world = scene12.R[a].T @ (rays[:, finite] * depth.ravel()[finite] - scene12.t[a][:, None])
+    img_a = cv2.imread(str(scene12.image_paths[a]), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    img_b = cv2.imread(str(scene12.image_paths[b]), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+
+    def correlation(shift_px: float) -> float:
+        pix = scene12.K[b] @ (scene12.R[b] @ world + scene12.t[b][:, None])
+        map_x = np.full(us.size, -10.0, np.float32)
+        map_y = np.full(us.size, -10.0, np.float32)
+        map_x[finite] = pix[0] / pix[2] + shift_px
+        map_y[finite] = pix[1] / pix[2]
+        map_x, map_y = map_x.reshape(height, width), map_y.reshape(height, width)
+        warped = cv2.remap(img_b, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        # Compare where view 1 sees the same plane (not occluded), away from plane boundaries.
+        seen = cv2.remap(plane_b.astype(np.float32), map_x, map_y, cv2.INTER_NEAREST,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0)
+        valid = (warped >= 0) & (seen == plane_a)
+        valid = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        assert valid.mean() > 0.5
+        return float(np.corrcoef(warped[valid], img_a[valid])[0, 1])
+
+    exact = correlation(0.0)
+    assert exact > 0.98  # only sensor noise, brightness change and resampling differ
+    assert exact > correlation(0.5) + 0.01
+    assert exact > correlation(1.0) + 0.05  # a one-pixel error is clearly worse
+
+
+def test_determinism(tmp_path: Path) -> None:
+    def render(folder: str, seed: int) -> dict[str, bytes]:
+        out = tmp_path / folder
+        synth.make_scene(out, n_images=3, seed=seed, size=(160, 120))
+        return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    first = render("one", 0)
+    assert len(first) == 3 + 1 + 3  # images, scene.json, three CSVs
+    assert render("two", 0) == first
+    synth.make_scene(tmp_path / "one", n_images=3, seed=0, size=(160, 120))  # rerun over existing output
+    assert render("one", 0) == first
+    other = render("three", 1)
+    assert other.keys() == first.keys()
+    assert all(other[k] != first[k] for k in first if k.endswith(".png"))
+
+
+def test_scene_is_fully_reconstructable(scene12: synth.SynthScene, tmp_path: Path) -> None:
+    models = _reconstruct(scene12, tmp_path)
+    assert models, "incremental mapping returned no model"
+    best = max(models.values(), key=lambda rec: rec.num_reg_images())
+    assert best.num_reg_images() == len(scene12.names)
+    poses = {im.name: im.cam_from_world() for im in best.images.values()}
+    errors = [
+        _relative_rotation_deg(poses[a].rotation.matrix(), poses[b].rotation.matrix(), scene12.R[a], scene12.R[b])
+        for i, a in enumerate(scene12.names)
+        for b in scene12.names[i + 1 :]
+    ]
+    assert max(errors) < 1.0
+
+
+def test_covisible_pairs(tmp_path: Path) -> None:
+    scene = synth.make_scene(tmp_path, n_images=24, size=(320, 240))
+    overlap = {(a, b): c for a, b, c in synth.covisible_pairs(scene, min_overlap=0.0)}
+    names = scene.names
+    assert len(overlap) == 24 * 23 // 2  # min_overlap=0 keeps every pair, each once with a < b
+    adjacent = [overlap[(names[i], names[i + 1])] for i in range(23)]
+    assert min(adjacent) > 0.5
+    # 24 views 10 degrees apart span 230 degrees: views 18 apart face each other across the tower.
+    opposite = [overlap[(names[i], names[i + 18])] for i in range(6)]
+    assert max(opposite) < 0.05
+    kept = synth.covisible_pairs(scene, min_overlap=0.3)
+    assert kept and all(c >= 0.3 for _, _, c in kept) and len(kept) < len(overlap)
