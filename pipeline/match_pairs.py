@@ -71,6 +71,7 @@ def match_pairs(
 ) -> dict[str, int]:
     """Match ``pairs`` of images in ``image_dir`` into ``out_path``; return counts (matched, failed, resumed)."""
     signature = json.dumps(matcher.signature(), sort_keys=True, default=str)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
     if out_path.exists():
         with h5py.File(out_path, "r") as fh:
             if fh.attrs.get("signature") == signature and all(pair_done(fh, a, b) for a, b in pairs):

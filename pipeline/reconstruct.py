@@ -18,7 +18,7 @@ import time
 import traceback
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -69,42 +69,50 @@ class SceneResult:
 
 
 class MatcherProvider:
-    """Builds the configured matcher once, on first use, falling back to SIFT when TopicFM weights are missing."""
+    """Builds the configured matcher on first use (and again only when the matcher settings change),
+    falling back to SIFT with one loud warning when TopicFM weights are missing."""
 
     def __init__(self, config: dict) -> None:
         self.config = config
         self._matcher: Matcher | None = None
+        self._key: str | None = None
         self.fallback: str | None = None
 
-    def get(self) -> Matcher:
-        """The matcher for this run."""
-        if self._matcher is None:
-            self._matcher = self._build()
+    @property
+    def name(self) -> str:
+        """Name of the matcher in use (the configured one before the first ``get``)."""
+        return self._matcher.name if self._matcher is not None else self.config["matcher"]["name"]
+
+    def get(self, config: dict | None = None) -> Matcher:
+        """The matcher for ``config`` (default: the run's config)."""
+        conf = (config or self.config)["matcher"]
+        key = config_hash(conf)
+        if self._matcher is None or key != self._key:
+            self._matcher, self._key = self._build(conf), key
         return self._matcher
 
-    def _build(self) -> Matcher:
-        conf = self.config["matcher"]
+    def _build(self, conf: dict) -> Matcher:
         name = conf["name"]
         if name == "topicfm":
             tconf = dict(conf["topicfm"])
             weights = Path(str(tconf.get("weights") or ""))
             if not weights.is_file():
-                self.fallback = (
+                message = (
                     f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
                     "falling back to SIFT"
                 )
-                logger.warning("!" * 80)
-                logger.warning("!!! %s", self.fallback)
-                logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
-                logger.warning("!" * 80)
+                if self.fallback != message:
+                    self.fallback = message
+                    logger.warning("!" * 80)
+                    logger.warning("!!! %s", message)
+                    logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
+                    logger.warning("!" * 80)
                 return load_matcher("sift", **conf["sift"])
             if tconf.get("device") == "auto":
                 import torch
 
                 tconf["device"] = "cuda" if torch.cuda.is_available() else "cpu"
             return load_matcher("topicfm", **tconf)
-        if name == "sift":
-            return load_matcher("sift", **conf["sift"])
         return load_matcher(name, **conf.get(name, {}))
 
 
@@ -171,7 +179,7 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
         return result
 
     # Matches
-    matcher = matchers.get()
+    matcher = matchers.get(config)
     signature = matcher.signature()
     matches_path = work / f"matches-{matcher.name}-{config_hash(signature)}.h5"
     with _timed(result, "matches"):
@@ -311,8 +319,13 @@ def run(
     scenes: list[str] | None = None,
     split: str | None = None,
     stop_after: str | None = None,
+    plan: Callable[[SceneInput, dict, float], dict] | None = None,
 ) -> RunSummary:
-    """Reconstruct every scene of ``data`` and write the submission ``out``; see the module docstring."""
+    """Reconstruct every scene of ``data`` and write the submission ``out``; see the module docstring.
+
+    ``plan(scene, config, elapsed_seconds)``, when given, returns the config to use for that scene
+    (e.g. a time budget that lowers resolution or pair counts for late scenes).
+    """
     t0 = time.perf_counter()
     work, out = Path(work), Path(out)
     layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
@@ -332,8 +345,9 @@ def run(
     write_submission(out, layout.rows, poses)
     for scene in layout.scenes:
         logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
+        scene_config = plan(scene, config, time.perf_counter() - t0) if plan else config
         try:
-            res = reconstruct_scene(scene, work / scene.dataset / scene.scene, config, matchers, stop_after)
+            res = reconstruct_scene(scene, work / scene.dataset / scene.scene, scene_config, matchers, stop_after)
         except Exception as exc:  # one broken scene must not cost the others their rows
             logger.error("scene %s failed: %s", scene.key, exc)
             logger.debug("%s", traceback.format_exc())
@@ -344,8 +358,7 @@ def run(
         write_submission(out, layout.rows, poses)
         logger.info("scene %s: %d/%d registered (%s)", scene.key, res.registered, res.images,
                     ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
-    matcher_name = matchers._matcher.name if matchers._matcher is not None else config["matcher"]["name"]
-    summary = RunSummary(layout.describe(), matcher_name, matchers.fallback, str(out), results, time.perf_counter() - t0)
+    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results, time.perf_counter() - t0)
     write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 

@@ -1,0 +1,54 @@
+"""IMC2022 fundamental-matrix submissions on synthetic pairs with exact ground truth."""
+
+from __future__ import annotations
+
+import csv
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.cli import main
+from pipeline.metrics.imc2022 import evaluate_fundamental, mean_average_accuracy
+from pipeline.synth import make_scene
+
+
+def test_fmatrix_submission_recovers_relative_poses(tmp_path: Path) -> None:
+    scene = make_scene(tmp_path / "synth", n_images=5, seed=2)
+    batch = tmp_path / "imc2022" / "test_images" / "b1"
+    batch.mkdir(parents=True)
+    for name in scene.names:
+        shutil.copy(scene.image_dir / name, batch / name)
+    ids = [Path(n).stem for n in scene.names]
+    pairs = [(ids[0], ids[1]), (ids[1], ids[2]), (ids[2], ids[3]), (ids[3], ids[4]), (ids[0], "missing")]
+    with open(tmp_path / "imc2022" / "test.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["sample_id", "batch_id", "image_1_id", "image_2_id"])
+        for a, b in pairs:
+            w.writerow([f"phototourism;b1;{a}-{b}", "b1", a, b])
+    out = tmp_path / "sub.csv"
+    code = main(["fmatrix", "--data", str(tmp_path / "imc2022"), "--out", str(out), "--matcher", "sift",
+                 "--work", str(tmp_path / "work"), "--set", "fmatrix.threshold_px=0.5"])
+    assert code == 0
+    with open(out, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["sample_id"] for r in rows] == [f"phototourism;b1;{a}-{b}" for a, b in pairs]
+    errs = []
+    for (a, b), row in zip(pairs[:-1], rows):
+        values = row["fundamental_matrix"].split(" ")
+        assert len(values) == 9
+        F = np.array([float(v) for v in values]).reshape(3, 3)
+        na, nb = f"{a}.png", f"{b}.png"
+        errs.append(evaluate_fundamental(F, scene.K[na], scene.R[na], scene.t[na], scene.K[nb], scene.R[nb], scene.t[nb]))
+    err_q, err_t = np.array(errs).T
+    assert err_q.max() < 2.0, err_q
+    # Synthetic units are metres at a 6 m rig: the IMC2022 thresholds (0.2-5 m) are loose here.
+    assert mean_average_accuracy(err_q, err_t) > 0.7
+    assert rows[-1]["fundamental_matrix"] == " ".join(["0.00000000e+00"] * 9)  # missing image: zero F
+
+
+def test_fmatrix_missing_test_csv_is_a_clear_error(tmp_path: Path, caplog) -> None:
+    with caplog.at_level(logging.ERROR):
+        code = main(["fmatrix", "--data", str(tmp_path), "--out", str(tmp_path / "o.csv"), "--matcher", "sift"])
+    assert code == 2 and "test.csv not found" in caplog.text

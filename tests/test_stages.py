@@ -1,0 +1,82 @@
+"""Unit checks of the stage functions: keypoint merging, the COLMAP pixel-origin shift, config overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline.config import ConfigError, apply_overrides, load_config
+from pipeline.database import shift_fundamental
+from pipeline.keypoints import merge_matches, one_to_one, read_keypoints
+from pipeline.match_pairs import pair_done
+
+
+def _write_matches(path: Path, pairs: dict) -> None:
+    with h5py.File(path, "w") as fh:
+        for (a, b), (k0, k1, c) in pairs.items():
+            g = fh.create_group(f"{a}/{b}")
+            g["keypoints0"], g["keypoints1"], g["confidence"] = k0, k1, c
+            g.attrs["complete"] = True
+
+
+def test_merge_makes_tracks_across_pairs(tmp_path: Path) -> None:
+    # The same point of image B is seen at slightly different positions in pairs A-B and B-C.
+    pairs = {
+        ("A", "B"): (np.array([[10.0, 10.0]], np.float32), np.array([[50.2, 60.3]], np.float32), np.array([0.5], np.float32)),
+        ("B", "C"): (np.array([[50.6, 60.9]], np.float32), np.array([[90.0, 20.0]], np.float32), np.array([0.9], np.float32)),
+    }
+    _write_matches(tmp_path / "m.h5", pairs)
+    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k.h5", cell_px=2.0)
+    kps = read_keypoints(tmp_path / "k.h5")
+    assert len(kps["B"]) == 1  # one keypoint for both observations: a track A-B-C
+    np.testing.assert_allclose(kps["B"][0], [50.6, 60.9], atol=1e-5)  # the better-scored position
+    with h5py.File(tmp_path / "k.h5") as fh:
+        assert fh["matches/A/B"][()].tolist() == [[0, 0]]
+        assert fh["matches/B/C"][()].tolist() == [[0, 0]]
+    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5", cell_px=0.25)
+    assert len(read_keypoints(tmp_path / "k2.h5")["B"]) == 2  # a finer grid keeps them apart
+
+
+def test_one_to_one_keeps_best_per_keypoint() -> None:
+    keep = one_to_one(np.array([0, 0, 1, 2]), np.array([5, 6, 7, 7]), np.array([0.9, 0.8, 0.95, 0.1]))
+    assert keep.tolist() == [0, 2]
+
+
+def test_fundamental_shift_to_colmap_origin() -> None:
+    rng = np.random.default_rng(0)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R *= np.sign(np.linalg.det(R))
+    t = np.array([1.0, 0.2, 0.1])
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    X = rng.uniform(-1, 1, (20, 3)) + [0, 0, 5]
+    x0 = (K @ X.T).T
+    x1 = (K @ (R @ X.T + t[:, None])).T
+    x0, x1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    h = lambda x: np.c_[x, np.ones(len(x))]  # noqa: E731
+    assert np.abs(np.sum(h(x1) @ F * h(x0), axis=1)).max() < 1e-9
+    Fs = shift_fundamental(F)
+    res = np.abs(np.sum(h(x1 + 0.5) @ Fs * h(x0 + 0.5), axis=1))
+    assert res.max() < 1e-9
+    assert np.abs(np.sum(h(x1) @ Fs * h(x0), axis=1)).max() > 1e-6  # the shift matters
+
+
+def test_overrides_parse_yaml_values_and_reject_unknown_keys() -> None:
+    config = load_config(None, ["verification.threshold_px=0.5", "pairs.strategies=[exhaustive]"])
+    assert config["verification"]["threshold_px"] == 0.5 and config["pairs"]["strategies"] == ["exhaustive"]
+    with pytest.raises(ConfigError, match="no key 'nope'"):
+        apply_overrides(config, ["mapping.nope=1"])
+    with pytest.raises(ConfigError, match="section.key=value"):
+        apply_overrides(config, ["mapping.seed"])
+
+
+def test_pair_done_requires_complete_flag(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "m.h5", "w") as fh:
+        fh.create_group("a/b")
+        assert not pair_done(fh, "a", "b")
+        fh["a/b"].attrs["complete"] = True
+        assert pair_done(fh, "a", "b") and not pair_done(fh, "a", "c")
