@@ -284,11 +284,13 @@ class RunSummary:
     submission: str
     scenes: list[SceneResult]
     total_time: float = 0.0
+    split: str | None = None
 
     def to_json(self) -> dict:
         """A JSON-serialisable form for ``summary.json``."""
         return {
             "layout": self.layout,
+            "split": self.split,
             "matcher": self.matcher,
             "matcher_fallback": self.matcher_fallback,
             "submission": self.submission,
@@ -358,7 +360,8 @@ def run(
         write_submission(out, layout.rows, poses)
         logger.info("scene %s: %d/%d registered (%s)", scene.key, res.registered, res.images,
                     ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
-    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results, time.perf_counter() - t0)
+    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
+                         time.perf_counter() - t0, layout.split)
     write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 
@@ -369,7 +372,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m pipeline reconstruct",
         description="Reconstruct IMC2023/IMC2024 scenes or a folder of images and write an IMC submission.",
     )
-    p.add_argument("--data", required=True, type=Path, help="competition root (train/, test/) or a folder of images")
+    p.add_argument("--data", type=Path, default=None,
+                   help="competition root (train/, test/) or a folder of images; default: the embedded synthetic "
+                        "scene, rendered on first use into WORK/synthetic-data")
     p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
     p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
@@ -382,20 +387,54 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def default_data(work: Path) -> Path:
+    """The embedded default input: a 12-image synthetic scene with exact ground truth, rendered once."""
+    from pipeline.synth import make_scene
+
+    root = work / "synthetic-data"
+    if not (root / "train" / "train_labels.csv").exists():
+        logger.info("no --data given: rendering the embedded synthetic scene into %s", root)
+        make_scene(root, n_images=12, seed=0)
+    return root
+
+
+def score_against_labels(data: Path, split: str | None, submission: Path) -> dict[str, dict] | None:
+    """IMC2023 and IMC2024 scores of a train-split submission when its labels are present, else None."""
+    from pipeline.evaluate import evaluate
+
+    folder = data / "train"
+    labels, thresholds = folder / "train_labels.csv", folder / "train_thresholds.csv"
+    if split == "test" or not labels.is_file() or not thresholds.is_file():
+        return None
+    return {m: evaluate(labels, thresholds, submission, metric=m, allow_missing=True) for m in ("imc2023", "imc2024")}
+
+
 def cli(argv: list[str]) -> int:
-    """``python -m pipeline reconstruct``: run, then print the per-scene summary table."""
+    """``python -m pipeline reconstruct``: run, print the per-scene summary (and scores on labelled data)."""
     args = build_parser().parse_args(argv)
     overrides = list(args.overrides)
     if args.matcher:
         overrides.append(f"matcher.name={args.matcher}")
     try:
         config = load_config(args.config, overrides)
-        summary = run(args.data, args.out, config, args.work, args.scenes, args.split, args.stop_after)
+        data = args.data if args.data is not None else default_data(args.work)
+        summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after)
     except (ConfigError, LayoutError) as exc:
         logger.error("%s", exc)
         return 2
     print(summary.table())
     if summary.matcher_fallback:
         print(f"\nNOTE: {summary.matcher_fallback}")
+    if args.stop_after is None:
+        try:
+            scores = score_against_labels(data, summary.split, args.out)
+        except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
+            logger.warning("could not score against the train labels: %s", exc)
+            scores = None
+        if scores:
+            ran = {s.key for s in summary.scenes}
+            print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
+            for key in sorted(ran & set(scores["imc2023"]["scenes"])):
+                print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
     print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
     return 0

@@ -107,3 +107,34 @@ def test_fountain_p11_all_images_registered_with_sift(imc_train: Path, tmp_path:
     assert scene.registered == 11, scene
     result = evaluate(imc_train / "train_labels.csv", imc_train / "train_thresholds.csv", out, metric="imc2023", allow_missing=True)
     assert result["scenes"]["strecha/fountain-P11"] >= 0.8
+
+
+def test_readme_main_command_without_data_uses_the_embedded_scene(tmp_path: Path, capsys) -> None:
+    from pipeline.cli import main
+
+    out = tmp_path / "submission.csv"
+    code = main(["reconstruct", "--out", str(out), "--work", str(tmp_path / "work"), "--config", "configs/fast_cpu.yaml",
+                 "--set", "matcher.sift.max_keypoints=2000"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "| synthetic/box-scene | 12 |" in printed and "12/12" in printed
+    assert "mAA imc2023" in printed
+    assert (tmp_path / "work" / "synthetic-data" / "train" / "train_labels.csv").exists()
+    assert len(out.read_text().splitlines()) == 13
+
+
+def test_missing_topicfm_weights_fall_back_to_sift_loudly(synth_root: Path, tmp_path: Path, caplog) -> None:
+    missing = tmp_path / "nowhere" / "topicfm_fast.ckpt"
+    config = load_config(None, [f"matcher.topicfm.weights={missing}", "matcher.sift.max_keypoints=1000",
+                                "matcher.sift.max_size=640"])
+    assert config["matcher"]["name"] == "topicfm"
+    with caplog.at_level("WARNING"):
+        summary = run(synth_root, tmp_path / "s.csv", config, work=tmp_path / "work", stop_after="matches")
+    assert summary.matcher == "sift"
+    assert str(missing) in summary.matcher_fallback and "matcher.topicfm.weights" in summary.matcher_fallback
+    assert sum(str(missing) in r.message for r in caplog.records if r.levelname == "WARNING") == 1
+    assert list((tmp_path / "work" / "synthetic" / "box-scene").glob("matches-sift-*.h5"))
+    import json
+
+    recorded = json.loads((tmp_path / "work" / "summary.json").read_text())
+    assert recorded["matcher_fallback"] == summary.matcher_fallback
