@@ -138,3 +138,19 @@ def test_missing_topicfm_weights_fall_back_to_sift_loudly(synth_root: Path, tmp_
 
     recorded = json.loads((tmp_path / "work" / "summary.json").read_text())
     assert recorded["matcher_fallback"] == summary.matcher_fallback
+
+
+def test_global_mapping_and_shared_camera_options(synth_root: Path, full_run, tmp_path: Path) -> None:
+    import pycolmap
+
+    _, reference = full_run
+    copy = tmp_path / "work"
+    shutil.copytree(reference.parent / "work", copy)
+    summary = run(synth_root, tmp_path / "g.csv", fast_config("mapping.method=global", "cameras.shared=true"), work=copy)
+    (scene,) = summary.scenes
+    assert scene.status["verification"] == "cached" and scene.status["database"] == "computed"
+    assert scene.registered == N_IMAGES
+    with pycolmap.Database.open(str(copy / "synthetic" / "box-scene" / "database.db")) as db:
+        assert db.num_cameras() == 1 and db.num_images() == N_IMAGES
+    labels = synth_root / "train" / "train_labels.csv"
+    assert evaluate(labels, synth_root / "train" / "train_thresholds.csv", tmp_path / "g.csv")["mean"] >= 0.9

@@ -80,3 +80,17 @@ def test_pair_done_requires_complete_flag(tmp_path: Path) -> None:
         assert not pair_done(fh, "a", "b")
         fh["a/b"].attrs["complete"] = True
         assert pair_done(fh, "a", "b") and not pair_done(fh, "a", "c")
+
+
+def test_exif_focal_length_becomes_the_prior(tmp_path: Path) -> None:
+    from PIL import Image
+
+    from pipeline.images import exif_focal_pixels
+
+    image = Image.fromarray(np.full((300, 400, 3), 100, np.uint8))
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 36  # FocalLengthIn35mmFilm: 36 mm -> focal = longest side
+    image.save(tmp_path / "with.jpg", exif=exif)
+    image.save(tmp_path / "without.jpg")
+    assert exif_focal_pixels(tmp_path / "with.jpg", 400, 300) == pytest.approx(400.0)
+    assert exif_focal_pixels(tmp_path / "without.jpg", 400, 300) is None

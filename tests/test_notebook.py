@@ -1,0 +1,125 @@
+"""The Kaggle notebook: it matches its generator, and it runs end to end (nbclient, kernel python3) on
+a synthetic scene laid out like /kaggle/input, writing a complete, correct submission and its pictures."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import shutil
+from pathlib import Path
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+from pipeline.evaluate import evaluate
+from pipeline.synth import make_scene
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO / "notebooks" / "kaggle_submission.ipynb"
+N_IMAGES = 7
+MISSING_SCENE_ROWS = 2  # rows naming a scene folder that does not exist: they must get fallback rows
+
+
+def _generator():
+    spec = importlib.util.spec_from_file_location("build_notebook", REPO / "notebooks" / "build_notebook.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_committed_notebook_is_the_generator_output() -> None:
+    assert NOTEBOOK.read_text(encoding="utf-8") == _generator().render(), "run python notebooks/build_notebook.py"
+
+
+def test_first_code_cell_holds_the_parameters() -> None:
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code[0].metadata.get("tags") == ["parameters"]
+    for name in ("DATA", "WEIGHTS", "MATCHER", "CONFIG", "WORK", "OUT", "BUDGET_HOURS", "WHEELS", "REPO"):
+        assert f"\n{name} = " in code[0].source, name
+    assert "/kaggle/working/submission.csv" in code[0].source
+
+
+@pytest.fixture(scope="module")
+def kaggle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """tmp/kaggle/input/image-matching-challenge-2023/{test/<dataset>/<scene>/images, sample_submission.csv}."""
+    root = tmp_path_factory.mktemp("kaggle")
+    synth = make_scene(root / "synth", n_images=N_IMAGES, seed=0)
+    competition = root / "kaggle" / "input" / "image-matching-challenge-2023"
+    shutil.copytree(synth.root / "train" / synth.dataset, competition / "test" / synth.dataset)
+    rows = [(path, synth.dataset, synth.scene) for path in synth.labels_image_path.values()]
+    rows += [(f"{synth.dataset}/missing-scene/images/{i:04d}.png", synth.dataset, "missing-scene") for i in range(MISSING_SCENE_ROWS)]
+    with open(competition / "sample_submission.csv", "w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"])
+        writer.writerows([*r, "1;0;0;0;1;0;0;0;1", "0;0;0"] for r in rows)
+    (root / "kaggle" / "working").mkdir()
+    return root
+
+
+@pytest.fixture(scope="module")
+def executed(kaggle: Path) -> nbformat.NotebookNode:
+    """The notebook run with PIPELINE_* pointing at the fake /kaggle tree (data and weights auto-detected)."""
+    env = {
+        "PIPELINE_KAGGLE_INPUT": str(kaggle / "kaggle" / "input"),
+        "PIPELINE_WHEELS": str(kaggle / "no-wheelhouse"),
+        "PIPELINE_REPO": str(REPO),
+        "PIPELINE_CONFIG": str(REPO / "configs" / "fast_cpu.yaml"),
+        "PIPELINE_MATCHER": "topicfm",  # no weights anywhere: exercises the SIFT fallback
+        "PIPELINE_OVERRIDES": "matcher.sift.max_keypoints=2000",
+        "PIPELINE_WORK": str(kaggle / "work"),
+        "PIPELINE_OUT": str(kaggle / "kaggle" / "working" / "submission.csv"),
+        "PIPELINE_BUDGET_HOURS": "1",
+    }
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in env.items():
+            mp.setenv(key, value)
+        mp.delenv("PIPELINE_DATA", raising=False)
+        mp.delenv("PIPELINE_WEIGHTS", raising=False)
+        mp.delenv("PIPELINE_PICTURES", raising=False)
+        nb = nbformat.read(NOTEBOOK, as_version=4)
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(kaggle)}}).execute()
+    return nb
+
+
+def test_every_cell_ran_without_error(executed: nbformat.NotebookNode) -> None:
+    code = [c for c in executed.cells if c.cell_type == "code"]
+    assert all(c.execution_count is not None for c in code)
+    errors = [o for c in code for o in c.outputs if o.output_type == "error"]
+    assert not errors, errors
+
+
+def _text(cell: nbformat.NotebookNode) -> str:
+    return "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
+
+
+def test_submission_has_every_row_and_correct_poses(kaggle: Path, executed: nbformat.NotebookNode) -> None:
+    out = kaggle / "kaggle" / "working" / "submission.csv"
+    with open(out, newline="", encoding="utf-8") as fh:
+        written = list(csv.DictReader(fh))
+    with open(kaggle / "kaggle" / "input" / "image-matching-challenge-2023" / "sample_submission.csv", newline="") as fh:
+        expected = [(r["image_path"], r["dataset"], r["scene"]) for r in csv.DictReader(fh)]
+    assert [(r["image_path"], r["dataset"], r["scene"]) for r in written] == expected
+    fallback = [r for r in written if r["scene"] == "missing-scene"]
+    assert len(fallback) == MISSING_SCENE_ROWS
+    assert all(r["translation_vector"] == "0.0;0.0;0.0" for r in fallback)
+    labels, thresholds = kaggle / "synth" / "train" / "train_labels.csv", kaggle / "synth" / "train" / "train_thresholds.csv"
+    result = evaluate(labels, thresholds, out, metric="imc2023")
+    assert result["mean"] >= 0.9, result
+    cells = {c.id: c for c in executed.cells}
+    assert "all 9 rows present and well-formed" in _text(cells["validate"])
+
+
+def test_pictures_written_and_displayed(kaggle: Path, executed: nbformat.NotebookNode) -> None:
+    pictures = kaggle / "kaggle" / "working" / "pictures"
+    for name in ("matches.png", "cameras-synthetic-box-scene.png"):
+        assert (pictures / name).stat().st_size > 10_000, name
+    assert not (pictures / "topics.png").exists()  # TopicFM fell back to SIFT: no topic picture
+    cells = {c.id: c for c in executed.cells}
+    for cell_id in ("matches", "cameras"):
+        assert any("image/png" in o.get("data", {}) for o in cells[cell_id].outputs), cell_id
+    assert "no topic picture: matcher sift (TopicFM weights not found" in _text(cells["topics"])
+    assert "| synthetic/box-scene | full |" in "".join(
+        o.get("data", {}).get("text/markdown", "") for o in cells["run"].outputs
+    )
