@@ -29,7 +29,7 @@ def _index(table: PoseTable, rows: np.ndarray, keys: list[str]) -> dict[str, int
     out: dict[str, int] = {}
     for row, key in zip(rows, keys):
         if key in out:
-            raise TableError(f"{table.name}, line {table.line[row]}: image {table.image[row]!r} is listed twice "
+            raise TableError(f"{table.name}, line {table.line[row]}: image '{table.image[row]}' is listed twice "
                              f"(first on line {table.line[out[key]]})")
         out[key] = int(row)
     return out
@@ -61,7 +61,7 @@ def _aligned_poses(gt: PoseTable, sub: PoseTable, gt_rows: np.ndarray, sub_rows:
     present = rows >= 0
     if not present.all() and missing == "error":
         first = gt_rows[np.argmin(present)]
-        raise TableError(f"{sub.name}: image {gt.image[first]!r} of {dataset}/{gt.scene[first]} "
+        raise TableError(f"{sub.name}: image '{gt.image[first]}' of {dataset}/{gt.scene[first]} "
                          f"({gt.name}, line {gt.line[first]}) is missing from the submission "
                          f"({int((~present).sum())} missing in all; --allow-missing scores them as unregistered)")
     fill = 0.0 if missing == "identity" else np.nan
