@@ -56,9 +56,10 @@ def load_config_file(path: str | Path) -> dict:
     data = _read_yaml(path)
     base_name = data.pop("base", None)
     if base_name is None:
-        if path.resolve() == DEFAULT_CONFIG.resolve():
+        if path.name == DEFAULT_CONFIG.name:  # the root of every chain
             return data
-        base = load_config_file(DEFAULT_CONFIG)
+        # From a checkout, configs/default.yaml; from an installed wheel, the default.yaml beside this file.
+        base = load_config_file(DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else path.parent / DEFAULT_CONFIG.name)
     else:
         base = load_config_file((path.parent / base_name).resolve())
     return deep_merge(base, data)

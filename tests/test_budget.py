@@ -17,9 +17,15 @@ def scene(name: str, n: int) -> SceneInput:
     return SceneInput("d", name, Path("/nonexistent"), rows)
 
 
+PINNED = [  # the values the expectations below are computed from, whatever the config files say today
+    "pairs.strategies=[exhaustive]", "pairs.exhaustive_below=20", "pairs.retrieval.top_k=10", "matcher.name=topicfm",
+    "matcher.topicfm.max_size=1472", "matcher.sift.max_size=1600", "matcher.sift.max_keypoints=8000",
+]
+
+
 @pytest.fixture
 def config() -> dict:
-    return load_config("configs/kaggle.yaml")
+    return load_config("configs/kaggle.yaml", PINNED)
 
 
 def test_scene_work_counts_exhaustive_or_retrieval_pairs_plus_images() -> None:
@@ -86,7 +92,7 @@ def test_exhaustive_below_lowered_only_when_another_strategy_is_configured(confi
     low = next(lv for lv in LEVELS if lv.name == "low")
     _, changes = degrade(config, low)
     assert "pairs.exhaustive_below" not in changes  # strategies: [exhaustive]
-    retrieval = load_config("configs/kaggle.yaml", ["pairs.strategies=[retrieval]"])
+    retrieval = load_config("configs/kaggle.yaml", [*PINNED, "pairs.strategies=[retrieval]"])
     out, changes = degrade(retrieval, low)
     assert changes["pairs.exhaustive_below"] == (20, 10) and out["pairs"]["exhaustive_below"] == 10
 
@@ -102,3 +108,12 @@ def test_decisions_are_deterministic_and_tabulated(config: dict) -> None:
     assert decide() == (first, table)
     assert table.count("\n") == 2 + 3 - 1
     assert "| d/b | low |" in table
+
+
+def test_time_recorded_before_the_run_counts_for_the_measured_rate(config: dict) -> None:
+    budget = TimeBudget(1000, {"d/a": 10, "d/b": 10})
+    budget.record("d/a", 50.0)  # matched in an earlier stage-by-stage run
+    assert budget.rate is None  # not measured in this run yet
+    budget.plan(scene("a", 10), config, 0.0)
+    budget.plan(scene("b", 10), config, 5.0)  # cached stages: only 5 s in this run
+    assert budget.rate == pytest.approx(55.0 / 55.0)

@@ -9,15 +9,17 @@ import shutil
 from pathlib import Path
 
 import nbformat
+import numpy as np
 import pytest
 from nbclient import NotebookClient
 
 from pipeline.evaluate import evaluate
-from pipeline.synth import make_scene
+from pipeline.synth import load_scene, make_scene
+from pipeline.visualize import camera_centres, plot_cameras, top_down_basis
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "kaggle_submission.ipynb"
-N_IMAGES = 7
+N_IMAGES = 8
 MISSING_SCENE_ROWS = 2  # rows naming a scene folder that does not exist: they must get fallback rows
 
 
@@ -108,7 +110,7 @@ def test_submission_has_every_row_and_correct_poses(kaggle: Path, executed: nbfo
     result = evaluate(labels, thresholds, out, metric="imc2023")
     assert result["mean"] >= 0.9, result
     cells = {c.id: c for c in executed.cells}
-    assert "all 9 rows present and well-formed" in _text(cells["validate"])
+    assert f"all {N_IMAGES + MISSING_SCENE_ROWS} rows present and well-formed" in _text(cells["validate"])
 
 
 def test_pictures_written_and_displayed(kaggle: Path, executed: nbformat.NotebookNode) -> None:
@@ -123,3 +125,15 @@ def test_pictures_written_and_displayed(kaggle: Path, executed: nbformat.Noteboo
     assert "| synthetic/box-scene | full |" in "".join(
         o.get("data", {}).get("text/markdown", "") for o in cells["run"].outputs
     )
+
+
+def test_top_down_view_is_perpendicular_to_the_cameras_up_direction(kaggle: Path) -> None:
+    scene = load_scene(kaggle / "synth")
+    poses = {n: (scene.R[n], scene.t[n]) for n in scene.names}
+    names, centres, views, ups = camera_centres(poses)
+    assert names == sorted(scene.names)
+    basis = top_down_basis(ups)  # synthetic world: z up, cameras upright
+    assert np.allclose(basis @ basis.T, np.eye(2)) and np.allclose(basis[:, 2], 0.0, atol=0.05)
+    assert np.allclose(centres[0], -scene.R[names[0]].T @ scene.t[names[0]])
+    assert np.all(np.einsum("ij,ij->i", views, -centres) > 0)  # every camera looks towards the tower at the origin
+    assert plot_cameras(poses, kaggle / "gt-cameras.png").stat().st_size > 10_000

@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Build the offline wheelhouse the Kaggle notebook installs from (Kaggle notebooks have no internet).
+#
+# Run on a machine WITH internet access, from anywhere:
+#     notebooks/build_wheelhouse.sh [OUT_DIR]          # default OUT_DIR: <repo>/wheelhouse (git-ignored)
+# then upload OUT_DIR as a Kaggle dataset named "topicfm-sfm-wheelhouse" (files only, no subfolders):
+#     kaggle datasets init -p OUT_DIR   # edit the title/slug in OUT_DIR/dataset-metadata.json
+#     kaggle datasets create -p OUT_DIR
+# and attach it to the notebook (it appears as /kaggle/input/topicfm-sfm-wheelhouse).
+#
+# OUT_DIR receives:
+#   * topicfm_sfm_pipeline-<version>-py3-none-any.whl   the project (pip wheel . --no-deps)
+#   * wheels of the runtime dependencies of pyproject.toml for Kaggle's interpreter and platform
+#     (pip download --only-binary=:all:), torch excluded by default: Kaggle images ship a CUDA torch
+#   * configs/*.yaml copied flat next to the wheels (the wheel does not contain configs/); the
+#     notebook's CONFIG defaults to <wheelhouse>/kaggle.yaml
+#
+# Environment:
+#   PYTHON_VERSION  interpreter of the Kaggle image (default 3.11)
+#   PLATFORMS       wheel platform tags accepted (default "manylinux2014_x86_64 manylinux_2_28_x86_64")
+#   WITH_TORCH=1    also download torch (large; only if the Kaggle image's torch is unsuitable)
+#   DRY_RUN=1       build the project wheel and the configs, print the download command instead of running it
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+OUT="$(mkdir -p "${1:-$REPO/wheelhouse}" && cd "${1:-$REPO/wheelhouse}" && pwd)"
+PYTHON_VERSION="${PYTHON_VERSION:-3.11}"
+PLATFORMS="${PLATFORMS:-manylinux2014_x86_64 manylinux_2_28_x86_64}"
+WITH_TORCH="${WITH_TORCH:-0}"
+DRY_RUN="${DRY_RUN:-0}"
+PYTHON="${PYTHON:-python3}"
+
+echo "wheelhouse: $OUT"
+"$PYTHON" -m pip wheel "$REPO" --no-deps -w "$OUT"
+cp "$REPO"/configs/*.yaml "$OUT/"
+
+requirements="$OUT/requirements-kaggle.txt"
+"$PYTHON" - "$REPO/pyproject.toml" "$WITH_TORCH" > "$requirements" <<'PY'
+import re
+import sys
+import tomllib
+
+with open(sys.argv[1], "rb") as fh:
+    dependencies = tomllib.load(fh)["project"]["dependencies"]
+for dep in dependencies:
+    name = re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0].lower()
+    if name == "torch" and sys.argv[2] != "1":
+        continue
+    print(dep)
+PY
+echo "dependencies ($requirements):"
+sed 's/^/  /' "$requirements"
+
+platform_args=()
+for platform in $PLATFORMS; do
+    platform_args+=(--platform "$platform")
+done
+download=("$PYTHON" -m pip download -r "$requirements" -d "$OUT" --only-binary=:all:
+          --python-version "$PYTHON_VERSION" --implementation cp "${platform_args[@]}")
+if [ "$DRY_RUN" = "1" ]; then
+    echo "DRY_RUN: would run: ${download[*]}"
+else
+    "${download[@]}"
+fi
+echo "done: $(ls "$OUT" | wc -l) files in $OUT"

@@ -1,0 +1,209 @@
+"""A time budget for a whole run: each scene gets its share of the time left, and a scene that would
+overrun its share is reconstructed with a cheaper config instead of eating later scenes' time.
+
+Pass ``TimeBudget.plan`` as ``run(..., plan=budget.plan)``. Before each scene it
+
+* measures how long the previous scene took (elapsed time between two ``plan`` calls), as seconds
+  per unit of work, where a scene's work is its expected number of pairs plus its images;
+* gives the scene ``share = time left * work / work of the scenes not done yet``;
+* picks the first level of ``LEVELS`` whose estimated time fits the share (before any measurement,
+  with no prior rate, the full config), and returns the config changed for that level;
+* when nearly out of time (less than ``reserve_seconds`` left), returns the cheapest level
+  (low-resolution SIFT, few keypoints and pairs) so the remaining scenes still get quick poses.
+
+The runner writes fallback rows for every image it cannot register, so whatever the budget decides
+the submission keeps every row. One ``TimeBudget`` serves one ``run`` call (``elapsed`` restarts at
+0 with every run): build it with the time left when that run starts.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+from pipeline.layout import SceneInput
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Level:
+    """One degradation step: image sizes, keypoints and retrieval partners scaled by ``scale``.
+
+    ``cost`` is the time relative to the full config (matching time grows with pixels, so about
+    ``scale ** 2``); ``sift`` switches the matcher to SIFT (cheaper than TopicFM on any device).
+    """
+
+    name: str
+    scale: float
+    cost: float
+    sift: bool = False
+
+
+LEVELS: tuple[Level, ...] = (
+    Level("full", 1.0, 1.0),
+    Level("reduced", 0.75, 0.75**2),
+    Level("low", 0.5, 0.5**2),
+    Level("minimal", 0.35, 0.05, sift=True),
+)
+
+MIN_SIZE = {"topicfm": 480, "sift": 480}  # longest side never goes below this
+MIN_KEYPOINTS = 512
+MIN_TOP_K = 3
+
+
+@dataclass
+class Decision:
+    """What the budget chose for one scene, and why (for the log and the notebook's table)."""
+
+    scene: str
+    level: str
+    elapsed: float
+    share: float
+    estimate: float | None
+    changes: dict[str, tuple[object, object]] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        """One line: level, share, estimate and each changed key ``old -> new``."""
+        est = f"{self.estimate:.0f}s" if self.estimate is not None else "unknown"
+        changed = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in self.changes.items()) or "no changes"
+        return f"{self.scene}: level {self.level} (share {self.share:.0f}s, full-config estimate {est}; {changed})"
+
+
+def scene_work(n_images: int, pairs_conf: Mapping) -> float:
+    """Expected work of a scene: its number of pairs (exhaustive or ``top_k`` per image) plus its images."""
+    strategies = list(pairs_conf.get("strategies") or ["exhaustive"])
+    if "exhaustive" in strategies or n_images < int(pairs_conf.get("exhaustive_below", 0)):
+        pairs = n_images * (n_images - 1) / 2
+    else:
+        pairs = n_images * int(pairs_conf.get("retrieval", {}).get("top_k", 10))
+    return float(pairs + n_images)
+
+
+def _round32(value: float) -> int:
+    return max(32, int(round(value / 32.0)) * 32)
+
+
+def degrade(config: dict, level: Level) -> tuple[dict, dict[str, tuple[object, object]]]:
+    """Return ``config`` changed for ``level`` and the changes as ``{dotted key: (old, new)}``."""
+    out = copy.deepcopy(config)
+    changes: dict[str, tuple[object, object]] = {}
+
+    def set_key(path: str, value: object) -> None:
+        node = out
+        *parents, last = path.split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                return
+            node = node[p]
+        if last in node and node[last] != value:
+            changes[path] = (node[last], value)
+            node[last] = value
+
+    if level.scale >= 1.0 and not level.sift:
+        return out, changes
+    matcher = out.get("matcher", {})
+    for name in ("topicfm", "sift"):
+        size = matcher.get(name, {}).get("max_size")
+        if size:
+            set_key(f"matcher.{name}.max_size", max(MIN_SIZE[name], _round32(size * level.scale)))
+    kps = matcher.get("sift", {}).get("max_keypoints")
+    if kps:
+        set_key("matcher.sift.max_keypoints", max(MIN_KEYPOINTS, int(kps * level.scale)))
+    if level.sift:
+        set_key("matcher.name", "sift")
+    pairs = out.get("pairs", {})
+    top_k = pairs.get("retrieval", {}).get("top_k")
+    if top_k:
+        set_key("pairs.retrieval.top_k", max(MIN_TOP_K, int(round(top_k * level.scale))))
+    # Lowering exhaustive_below only matters (and only works) when another pair strategy is configured.
+    if "exhaustive" not in (pairs.get("strategies") or ["exhaustive"]) and pairs.get("exhaustive_below"):
+        set_key("pairs.exhaustive_below", max(2, int(pairs["exhaustive_below"] * level.scale)))
+    return out, changes
+
+
+class TimeBudget:
+    """Splits ``total_seconds`` over the scenes of one run; ``plan`` is the hook ``run`` calls per scene.
+
+    ``images_per_scene`` maps ``dataset/scene`` keys to image counts (scenes ``plan`` meets that are
+    not listed are added with their own count). ``seconds_per_unit`` is an optional prior rate (seconds
+    per pair-or-image at the full config) used until a scene has been measured; ``reserve_seconds``
+    is the time left below which every scene gets the cheapest level.
+    """
+
+    def __init__(self, total_seconds: float, images_per_scene: Mapping[str, int], seconds_per_unit: float | None = None,
+                 reserve_seconds: float = 120.0, levels: tuple[Level, ...] = LEVELS) -> None:
+        if total_seconds <= 0:
+            logger.warning("time budget of %.0fs: every scene gets the cheapest config", total_seconds)
+        self.total_seconds = float(total_seconds)
+        self.images = dict(images_per_scene)
+        self.prior_rate = seconds_per_unit
+        self.reserve_seconds = float(reserve_seconds)
+        self.levels = levels
+        self.decisions: list[Decision] = []
+        self._done: set[str] = set()
+        self._seconds: dict[str, float] = {}  # per scene: time measured (in this run and recorded earlier)
+        self._units: dict[str, float] = {}  # per scene measured in this run: work * level cost
+        self._current: tuple[str, float, float] | None = None  # scene, elapsed at its start, its work * cost
+
+    @property
+    def rate(self) -> float | None:
+        """Measured seconds per unit of full-config work (the prior until a scene has been measured)."""
+        units = sum(self._units.values())
+        if units > 0:
+            return sum(self._seconds.get(k, 0.0) for k in self._units) / units
+        return self.prior_rate
+
+    def record(self, key: str, seconds: float) -> None:
+        """Add time already spent on scene ``key`` before this run (e.g. matching it in a stage-by-stage
+        run); it counts once this run has measured the scene, so cached stages do not make it look cheap."""
+        self._seconds[key] = self._seconds.get(key, 0.0) + float(seconds)
+
+    def _finish_current(self, elapsed: float) -> None:
+        if self._current is None:
+            return
+        key, start, units = self._current
+        self._done.add(key)
+        if elapsed >= start and units > 0:
+            self._seconds[key] = self._seconds.get(key, 0.0) + elapsed - start
+            self._units[key] = units
+        self._current = None
+
+    def plan(self, scene: SceneInput, config: dict, elapsed: float) -> dict:
+        """The config for ``scene`` given ``elapsed`` seconds since the run started (see the module docstring)."""
+        self._finish_current(elapsed)
+        self.images.setdefault(scene.key, len(scene.names))
+        pairs_conf = config.get("pairs", {})
+        work = scene_work(self.images[scene.key], pairs_conf)
+        pending = work + sum(scene_work(n, pairs_conf) for k, n in self.images.items() if k != scene.key and k not in self._done)
+        left = self.total_seconds - elapsed
+        share = max(0.0, left) * work / pending if pending > 0 else max(0.0, left)
+        rate = self.rate
+        estimate = rate * work if rate is not None else None
+
+        if left <= self.reserve_seconds:
+            level, why = self.levels[-1], f"nearly out of time ({left:.0f}s left, reserve {self.reserve_seconds:.0f}s)"
+        elif estimate is None:
+            level, why = self.levels[0], "no measurement yet"
+        else:
+            fitting = [lv for lv in self.levels if estimate * lv.cost <= share]
+            level = fitting[0] if fitting else self.levels[-1]
+            why = f"estimate {estimate * level.cost:.0f}s at this level"
+        scene_config, changes = degrade(config, level)
+        decision = Decision(scene.key, level.name, elapsed, share, estimate, changes)
+        self.decisions.append(decision)
+        log = logger.info if level is self.levels[0] else logger.warning
+        log("time budget: %s; %s", decision.describe(), why)
+        self._current = (scene.key, elapsed, work * level.cost)
+        return scene_config
+
+    def table(self) -> str:
+        """The decisions so far as a Markdown table."""
+        lines = ["| scene | level | started at | share | full-config estimate | changes |", "|---|---|---|---|---|---|"]
+        for d in self.decisions:
+            est = f"{d.estimate:.0f}s" if d.estimate is not None else "-"
+            changes = "; ".join(f"{k}: {a} -> {b}" for k, (a, b) in d.changes.items()) or "-"
+            lines.append(f"| {d.scene} | {d.level} | {d.elapsed:.0f}s | {d.share:.0f}s | {est} | {changes} |")
+        return "\n".join(lines)
