@@ -69,7 +69,7 @@ def estimate_relative_pose(
     if len(kpts0) < 5:
         return None
     K0, K1 = np.asarray(K0, dtype=np.float64), np.asarray(K1, dtype=np.float64)
-    f_mean = np.mean([K0[0, 0], K1[1, 1], K0[0, 0], K1[1, 1]])
+    f_mean = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
     n0 = (kpts0 - K0[[0, 1], [2, 2]]) / K0[[0, 1], [0, 1]]
     n1 = (kpts1 - K1[[0, 1], [2, 2]]) / K1[[0, 1], [0, 1]]
     cv2.setRNGSeed(seed)
