@@ -4,22 +4,31 @@
 
 pairs:
   # Strategies, combined by union: exhaustive | retrieval | prematch | topics.
-  strategies: [exhaustive]
+  strategies: [retrieval]
   # Below this many images every pair is matched (exhaustive), whatever `strategies` says.
   exhaustive_below: 20
   retrieval:
-    top_k: 10              # most similar images kept per image
-    min_similarity: 0.0    # pairs with a higher global similarity are also kept (beyond top_k)...
-    max_extra: 0           # ...up to this many extra per image (0: threshold only filters top_k)
-    min_pairs_per_image: 5 # every image keeps at least this many partners
-    vocabulary_size: 64    # VLAD clusters, learned on the scene's own RootSIFT descriptors
+    # Global VLAD descriptor over RootSIFT (vocabulary learned on the scene itself, no weights);
+    # the pair graph is always made connected (components joined by their most similar pair).
+    top_k: 20              # most similar images kept per image
+    min_similarity: -1.0   # top_k partners below this cosine similarity are dropped (-1: off)...
+    max_extra: 0           # ...and up to this many more per image above it are added (0: none)
+    min_pairs_per_image: 5 # every image keeps at least this many partners, whatever the threshold
+    vocabulary_size: 32    # VLAD clusters (seeded k-means on the scene's own descriptors)
     max_size: 640          # longest side at which retrieval features are computed
     max_keypoints: 1500
+    query_expansion: 6     # average query expansion with this many nearest neighbours (0: off; at most (N-1)/4)
   prematch:
-    max_size: 480          # fast low-resolution SIFT matching
+    # Fast low-resolution SIFT on every pair; keeps pairs with enough MAGSAC inliers (cost ~N^2).
+    max_size: 480
+    max_keypoints: 1000
     min_inliers: 30
+    threshold_px: 1.5      # MAGSAC threshold in pixels of the downscaled image
+    max_iters: 1000
   topics:
-    top_k: 10              # pairs kept per image by topic covisibility (needs TopicFM weights)
+    # TopicFM image-level topic covisibility sum_k theta_A[k] * theta_B[k] (needs matcher.topicfm.weights;
+    # skipped with a warning without them).
+    top_k: 10              # pairs kept per image
 
 matcher:
   # topicfm (needs weights) or sift. When topicfm's weights are missing the run falls back to

@@ -33,7 +33,7 @@ from pipeline.mapping import best_model, load_models, poses_by_name, run_mapping
 from pipeline.match_pairs import match_pairs
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import Matcher
-from pipeline.pairs import read_pairs, select_pairs, write_pairs
+from pipeline.pairs import pairs_signature, read_pairs, select_pairs, write_pairs
 from pipeline.submission import Pose, write_submission
 from pipeline.verification import read_verified, verify_pairs
 
@@ -165,12 +165,12 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
 
     # Pairs
     pairs_path = work / "pairs.txt"
-    pairs_key = config_hash(names, config["pairs"])
+    pairs_key = config_hash(names, pairs_signature(config["pairs"], config["matcher"]))
     with _timed(result, "pairs"):
         if stages.is_done(pairs_path, pairs_key):
             pairs, result.status["pairs"] = read_pairs(pairs_path), "cached"
         else:
-            pairs, counts = select_pairs(scene.image_dir, names, config["pairs"])
+            pairs, counts = select_pairs(scene.image_dir, names, config["pairs"], config["matcher"])
             write_pairs(pairs_path, pairs)
             stages.mark_done(pairs_path, pairs_key, counts=counts)
             result.status["pairs"] = "computed"

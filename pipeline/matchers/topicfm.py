@@ -1,0 +1,166 @@
+"""TopicFM-fast / TopicFM+ behind the Matcher interface: resizing, inference and coordinate mapping.
+
+Images are converted to gray, resized so the longest side is ``max_size`` (up or down; each side
+rounded to the nearest multiple of 16, at least 16), matched, and the keypoints mapped back to the
+ORIGINAL image with separate x/y factors sx = W_orig / W_net, sy = H_orig / H_net and the
+pixel-centre convention x_orig = (x_net + 0.5) * sx - 0.5 (the same as the SIFT matcher), so a
+pixel centre maps to a pixel centre. ``max_size=None`` feeds the image as is (sides must then be
+multiples of 16).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from pipeline.images import to_gray
+from pipeline.topicfm.model import TopicFM, default_conf as model_default_conf
+from pipeline.topicfm.topic_transformer import image_topic_distribution
+from pipeline.topicfm.weights import RELEASE_HINT, load_topicfm
+
+logger = logging.getLogger(__name__)
+
+DIVISOR = 16
+
+default_conf: dict[str, Any] = {
+    "weights": None,  # path to topicfm_fast.ckpt / topicfm_plus.ckpt (.ckpt, .pt or .safetensors)
+    "variant": "fast",  # fast | plus; must agree with the checkpoint
+    "max_size": 1472,  # longest side fed to the network (None: image as is, sides % 16 == 0)
+    "match_threshold": 0.25,  # coarse dual-softmax threshold (the authors' test setting)
+    "device": "auto",  # auto | cpu | cuda
+    "fp16": True,  # fp16 autocast on CUDA; ignored on CPU (fp32)
+    "random_init": False,  # allow weights=None: random weights at the published widths (benchmarks)
+    "chunk_size": 1024,  # rows per chunk of the memory-efficient coarse matching (no effect on output)
+}
+
+
+def network_size(width: int, height: int, max_size: int | None) -> tuple[int, int]:
+    """(width, height) fed to the network: longest side ``max_size``, both sides multiples of 16."""
+    if max_size is None:
+        if width % DIVISOR or height % DIVISOR:
+            raise ValueError(
+                f"max_size=None feeds the image as is, so its sides must be divisible by {DIVISOR}; "
+                f"got {width}x{height}"
+            )
+        return width, height
+    scale = max_size / max(width, height)
+    return (
+        max(DIVISOR, round(width * scale / DIVISOR) * DIVISOR),
+        max(DIVISOR, round(height * scale / DIVISOR) * DIVISOR),
+    )
+
+
+def to_original(points: torch.Tensor, sx: float, sy: float) -> np.ndarray:
+    """Map (N, 2) network-input pixel coordinates to the original image: (x + 0.5) * s - 0.5, float32."""
+    xy = points.double().cpu().numpy()
+    return ((xy + 0.5) * np.array([sx, sy]) - 0.5).astype(np.float32)
+
+
+class TopicFMMatcher:
+    """Dense TopicFM matcher; see the module docstring for resizing and coordinates."""
+
+    name = "topicfm"
+
+    def __init__(self, **conf: Any) -> None:
+        unknown = set(conf) - set(default_conf)
+        if unknown:
+            raise ValueError(f"unknown TopicFM options {sorted(unknown)}; known: {sorted(default_conf)}")
+        self.conf = {**default_conf, **conf}
+        device = self.conf["device"]
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        self.model = self._build_model().to(self.device)
+        self.model.conf["match"]["thr"] = float(self.conf["match_threshold"])
+        self.fp16 = bool(self.conf["fp16"]) and self.device.type == "cuda"
+
+    def _build_model(self) -> TopicFM:
+        """Load the checkpoint, or build random published-width weights when explicitly allowed."""
+        weights = self.conf["weights"]
+        if weights is None:
+            if not self.conf["random_init"]:
+                raise ValueError(f"TopicFM needs weights (or random_init=True for benchmarks): {RELEASE_HINT}")
+            logger.warning("TopicFM-%s with RANDOM weights (random_init=True)", self.conf["variant"])
+            with torch.random.fork_rng(devices=[]):  # deterministic, global RNG state untouched
+                torch.manual_seed(0)
+                return TopicFM(model_default_conf(self.conf["variant"])).eval()
+        return load_topicfm(weights, self.conf["variant"])
+
+    def signature(self) -> dict:
+        """Every setting that changes the output (the cache key of the matches file)."""
+        sig: dict[str, Any] = {
+            "name": self.name,
+            "variant": self.model.conf["variant"],
+            "max_size": self.conf["max_size"],
+            "match_threshold": float(self.conf["match_threshold"]),
+            "border_rm": self.model.conf["match"]["border_rm"],
+            "precision": "fp16" if self.fp16 else "fp32",
+            "device": self.device.type,
+            "widths": {k: self.model.conf[k] for k in ("fpn", "coarse", "fine")},
+        }
+        weights = self.conf["weights"]
+        if weights is None:
+            sig["weights"] = "random_init(seed=0)"
+        else:
+            stat = Path(weights).stat()
+            sig.update(
+                {"weights": str(Path(weights).resolve()), "weights_size": stat.st_size, "weights_mtime": stat.st_mtime}
+            )
+        return sig
+
+    def _prepare(self, image: np.ndarray) -> tuple[torch.Tensor, float, float]:
+        """Gray, resized (1, 1, h, w) float tensor in [0, 1] and the x/y factors back to the original."""
+        gray = to_gray(np.asarray(image))
+        if gray.dtype != np.uint8:
+            raise ValueError(f"expected a uint8 image, got {gray.dtype}")
+        h, w = gray.shape
+        nw, nh = network_size(w, h, self.conf["max_size"])
+        if (nw, nh) != (w, h):
+            interp = cv2.INTER_AREA if nw * nh < w * h else cv2.INTER_LINEAR
+            gray = cv2.resize(gray, (nw, nh), interpolation=interp)
+        tensor = torch.from_numpy(gray).to(self.device, torch.float32).div_(255.0)[None, None]
+        return tensor, w / nw, h / nh
+
+    def _autocast(self) -> torch.autocast:
+        """fp16 autocast on CUDA when enabled, a disabled autocast otherwise."""
+        return torch.autocast(self.device.type, dtype=torch.float16, enabled=self.fp16)
+
+    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
+        """Match two images; keypoints in original pixels, topic maps per coarse cell of the network input."""
+        t0, sx0, sy0 = self._prepare(image0)
+        t1, sx1, sy1 = self._prepare(image1)
+        with torch.inference_mode(), self._autocast():
+            out = self.model({"image0": t0, "image1": t1}, chunk_size=int(self.conf["chunk_size"]))
+        kp0, kp1 = to_original(out["mkpts0_f"], sx0, sy0), to_original(out["mkpts1_f"], sx1, sy1)
+        hw0, hw1 = out["hw0_c"].tolist(), out["hw1_c"].tolist()
+        prob0, prob1 = out["topic_probs0"].float(), out["topic_probs1"].float()
+        return {
+            "keypoints0": kp0,
+            "keypoints1": kp1,
+            # Coarse-cell positions of the same matches, before the fine refinement.
+            "coarse_keypoints0": to_original(out["mkpts0_c"], sx0, sy0),
+            "coarse_keypoints1": to_original(out["mkpts1_c"], sx1, sy1),
+            "confidence": out["mconf"].float().cpu().numpy().astype(np.float32),
+            "topics0": prob0[0].argmax(-1).reshape(hw0).cpu().numpy().astype(np.int32),
+            "topics1": prob1[0].argmax(-1).reshape(hw1).cpu().numpy().astype(np.int32),
+            # Image-level topic distributions of this pair (context pooled over both images).
+            "topic_theta0": image_topic_distribution(prob0)[0].cpu().numpy().astype(np.float32),
+            "topic_theta1": image_topic_distribution(prob1)[0].cpu().numpy().astype(np.float32),
+        }
+
+    def image_topics(self, image: np.ndarray) -> np.ndarray:
+        """Image-level topic distribution theta (n_topics,) from one backbone + context-pooling pass.
+
+        The image is resized as in ``match``; the topic tokens are pooled against this image's
+        coarse features alone; theta = L1-normalised sum over cells of softmax_k(<F_i, T_hat_k> /
+        sqrt(C)). Covisibility of images A and B: sum_k theta_A[k] * theta_B[k].
+        """
+        tensor, _, _ = self._prepare(image)
+        with torch.inference_mode(), self._autocast():
+            theta = self.model.image_topics(tensor)
+        return theta.float().cpu().numpy().astype(np.float32)

@@ -1,0 +1,22 @@
+"""TopicFM-fast and TopicFM+ (Giang, Song, Jo: "TopicFM+: Boosting Accuracy and Efficiency of Topic-Assisted
+Feature Matching"), inference only, loading the authors' released checkpoints.
+
+Parts: ``backbone`` (FPN, 1/8 and 1/2 maps), ``topic_transformer`` (context pooling, topic inference,
+context merging), ``coarse_matching`` (dual-softmax, threshold, border, mutual NN; chunked),
+``fine_matching`` (MLP-Mixer refinement with the self-detector), ``model`` (the network),
+``weights`` (strict checkpoint loading), ``topic_picture`` (covisible-topic visualisation). The
+matcher wrapper is ``pipeline.matchers.topicfm.TopicFMMatcher``.
+"""
+
+from pipeline.topicfm.model import TopicFM, default_conf
+from pipeline.topicfm.topic_picture import save_topic_picture
+from pipeline.topicfm.weights import CheckpointMismatchError, WeightsNotFoundError, load_topicfm
+
+__all__ = [
+    "CheckpointMismatchError",
+    "TopicFM",
+    "WeightsNotFoundError",
+    "default_conf",
+    "load_topicfm",
+    "save_topic_picture",
+]

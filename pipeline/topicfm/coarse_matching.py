@@ -1,0 +1,173 @@
+"""Coarse matching: dual-softmax confidence, threshold, border removal and mutual nearest neighbours.
+
+Paper Eq. dual_softmax: P_c = DualSoft(<F_hat^A_i, F_hat^B_j>). As in the authors' code the
+similarity is scaled by 1/sqrt(C) (C = coarse d_model, no extra temperature):
+s_ij = <f_i, f_j> / sqrt(C), P_c[i, j] = softmax_j(s)[i, j] * softmax_i(s)[i, j].
+
+A cell pair (i, j) is a match iff P_c[i, j] > thr, P_c[i, j] is the maximum of its row AND of its
+column (mutual nearest neighbour, computed on the whole matrix), and neither cell lies within
+``border`` cells of its image's edge. Matches are sorted by decreasing confidence.
+
+Two implementations with the same result:
+
+* :func:`dual_softmax_matrix` + :func:`matches_from_matrix` materialise the L x S matrix (the
+  authors' way; used for the fixture comparison and the benchmark baseline);
+* :func:`chunked_mutual_matches` never holds it: pass 1 accumulates the row and column
+  log-sum-exp of s over row chunks; since P_c = exp(2 s_ij - lse_row_i - lse_col_j), the row argmax
+  of P_c is argmax_j (2 s_ij - lse_col_j) and the column argmax is argmax_i (2 s_ij - lse_row_i),
+  which pass 2 finds chunk by chunk (only for rows that can hold a match). Memory is
+  O(chunk * S) instead of O(L * S); the matched confidences equal the full matrix's to float32
+  rounding (measured <= 3e-5 on the fixtures, the matches themselves identical).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def similarity(feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
+    """Scaled similarity s = f0 f1^T / sqrt(C) for (L, C) and (S, C) features; (L, S)."""
+    return (feat0 @ feat1.transpose(0, 1)) / feat0.shape[-1] ** 0.5
+
+
+def dual_softmax_matrix(feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
+    """Full dual-softmax confidence matrix for (L, C) and (S, C) features (memory O(L * S))."""
+    with torch.autocast(feat0.device.type, enabled=False):
+        return _dual_softmax_matrix(feat0.float(), feat1.float())
+
+
+def _dual_softmax_matrix(feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
+    """:func:`dual_softmax_matrix` in the current precision."""
+    s = similarity(feat0, feat1)
+    return F.softmax(s, 0) * F.softmax(s, 1)
+
+
+def border_mask(hw: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
+    """Boolean (h * w,) mask of coarse cells at least ``border`` cells away from every edge."""
+    h, w = hw
+    ok = torch.zeros(h, w, dtype=torch.bool, device=device)
+    if h > 2 * border and w > 2 * border:
+        ok[border : h - border, border : w - border] = True
+    return ok.flatten()
+
+
+def _finalise(
+    i_ids: torch.Tensor, j_ids: torch.Tensor, conf: torch.Tensor, keep: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Keep the selected candidate pairs and sort them by decreasing confidence."""
+    i_ids, j_ids, conf = i_ids[keep], j_ids[keep], conf[keep]
+    order = torch.argsort(conf, descending=True, stable=True)
+    return i_ids[order], j_ids[order], conf[order]
+
+
+def matches_from_matrix(
+    conf: torch.Tensor, thr: float, border: int, hw0: tuple[int, int], hw1: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mutual-NN matches (i_ids, j_ids, conf) from a full (L, S) confidence matrix."""
+    j_best = conf.argmax(dim=1)
+    i_best = conf.argmax(dim=0)
+    i_ids = torch.arange(conf.shape[0], device=conf.device)
+    c = conf[i_ids, j_best]
+    keep = (i_best[j_best] == i_ids) & (c > thr)
+    keep &= border_mask(hw0, border, conf.device) & border_mask(hw1, border, conf.device)[j_best]
+    return _finalise(i_ids, j_best, c, keep)
+
+
+def _chunk_logsumexp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Row maxima, row log-sum-exp and column log-sum-exp of a similarity chunk (max-shifted, exact).
+
+    Written with amax / in-place exp into the preallocated ``work`` buffer: about twice as fast as
+    two torch.logsumexp calls on CPU, and no large allocation per chunk.
+    """
+    row_max = s.amax(dim=1)
+    torch.sub(s, row_max[:, None], out=work).exp_()
+    row_lse = work.sum(dim=1).log_().add_(row_max)
+    col_max = s.amax(dim=0)
+    torch.sub(s, col_max[None, :], out=work).exp_()
+    col_lse = work.sum(dim=0).log_().add_(col_max)
+    return row_max, row_lse, col_lse
+
+
+def chunked_mutual_matches(
+    feat0: torch.Tensor,
+    feat1: torch.Tensor,
+    thr: float,
+    border: int,
+    hw0: tuple[int, int],
+    hw1: tuple[int, int],
+    chunk: int = 1024,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The same matches as :func:`matches_from_matrix` without materialising the L x S matrix.
+
+    Work is done in float32 (features are upcast, autocast is off), ``chunk`` rows of the
+    similarity at a time, in two reused (chunk, S) buffers.
+
+    * Pass 1: exact row maxima m_i and lse_row_i per chunk; lse_col accumulated over chunks.
+    * Rows with exp(m_i - lse_row_i) <= thr are skipped: P_c[i, j] <= softmax_j(s)[i, j] <= that
+      bound, so such a row holds no match, and since any accepted match has P_c > thr, a skipped
+      row can never be the column maximum that would have vetoed it.
+    * Pass 2, on the remaining rows: A = 2 s_ij - lse_col_j (one addmm; 2 / sqrt(C) is a power of
+      two for the published widths, so the scaling is exact), row argmax of A = row argmax of P_c;
+      then log P_c = A - lse_row_i and its column maxima (the mutual nearest neighbour test). The
+      confidence of a match is exp(log P_c) from the same matrix.
+    """
+    with torch.autocast(feat0.device.type, enabled=False):
+        return _chunked_mutual_matches(feat0.float(), feat1.float(), thr, border, hw0, hw1, chunk)
+
+
+def _chunked_mutual_matches(
+    feat0: torch.Tensor,
+    feat1: torch.Tensor,
+    thr: float,
+    border: int,
+    hw0: tuple[int, int],
+    hw1: tuple[int, int],
+    chunk: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`chunked_mutual_matches` on float32 features."""
+    n0, n1 = feat0.shape[0], feat1.shape[0]
+    device = feat0.device
+    chunk = max(1, min(chunk, n0))
+    sim_buf = torch.empty(chunk, n1, device=device)
+    work_buf = torch.empty(chunk, n1, device=device)
+    scaled0 = feat0 / feat0.shape[-1] ** 0.5
+    right = feat1.transpose(0, 1)
+    lse_row = torch.empty(n0, device=device)
+    row_max = torch.empty(n0, device=device)
+    lse_col = torch.full((n1,), -float("inf"), device=device)
+    for start in range(0, n0, chunk):  # pass 1: row and column log-sum-exp, row maxima
+        rows = slice(start, start + chunk)
+        r = scaled0[rows].shape[0]
+        s = torch.mm(scaled0[rows], right, out=sim_buf[:r])
+        row_max[rows], lse_row[rows], chunk_col = _chunk_logsumexp(s, work_buf[:r])
+        lse_col = torch.logaddexp(lse_col, chunk_col)
+    live = (torch.exp(row_max - lse_row) > thr).nonzero(as_tuple=True)[0]
+    left = feat0[live] * (2 / feat0.shape[-1] ** 0.5)
+    bias = -lse_col[None, :]
+    j_best = torch.empty(live.numel(), dtype=torch.long, device=device)
+    log_conf = torch.empty(live.numel(), device=device)
+    col_best = torch.full((n1,), -float("inf"), device=device)
+    i_best = torch.full((n1,), -1, dtype=torch.long, device=device)
+    for start in range(0, live.numel(), chunk):  # pass 2: row and column argmax of log P_c
+        rows = slice(start, start + chunk)
+        r = left[rows].shape[0]
+        log_p = torch.addmm(bias, left[rows], right, out=sim_buf[:r])
+        best, j_best[rows] = log_p.max(dim=1)
+        lse = lse_row[live[rows]]
+        log_conf[rows] = best - lse
+        log_p -= lse[:, None]
+        chunk_best, chunk_arg = log_p.max(dim=0)
+        better = chunk_best > col_best  # strict: the first (lowest) row wins ties, like argmax
+        col_best = torch.where(better, chunk_best, col_best)
+        i_best = torch.where(better, live[chunk_arg + start], i_best)
+    conf = log_conf.exp()
+    keep = (i_best[j_best] == live) & (conf > thr)
+    keep &= border_mask(hw0, border, device)[live] & border_mask(hw1, border, device)[j_best]
+    return _finalise(live, j_best, conf, keep)
+
+
+def cell_centres(ids: torch.Tensor, hw: tuple[int, int], scale: float) -> torch.Tensor:
+    """Pixel coordinates (x, y) of coarse cells: (id % w, id // w) * scale, the authors' convention."""
+    w = hw[1]
+    return torch.stack([ids % w, torch.div(ids, w, rounding_mode="floor")], dim=1).float() * scale

@@ -1,0 +1,159 @@
+"""The TopicFM network (TopicFM-fast and TopicFM+): two gray images in, coarse and refined matches out."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import nn
+
+from pipeline.topicfm.backbone import FPN
+from pipeline.topicfm.coarse_matching import (
+    cell_centres,
+    chunked_mutual_matches,
+    dual_softmax_matrix,
+    matches_from_matrix,
+)
+from pipeline.topicfm.fine_matching import FineNetwork, crop_windows, refine
+from pipeline.topicfm.topic_transformer import TopicFormer, image_topic_distribution
+
+VARIANTS = ("fast", "plus")
+
+# The authors' published configurations (src/config/default.py + configs/megadepth_test_topicfm*.py).
+_FAST_CONF: dict[str, Any] = {
+    "variant": "fast",
+    "fpn": {"initial_dim": 128, "block_dims": [128, 192, 256, 384]},
+    "coarse": {
+        "d_model": 256,
+        "nhead": 2,
+        "attention": "full",
+        "n_topics": 100,
+        "n_seed_layers": 5,
+        "n_topic_transformers": 1,
+        "n_samples": 0,
+    },
+    "fine": {"d_model": 128, "n_mlp_mixer_blocks": 2, "window": 5},
+    "match": {"thr": 0.25, "border_rm": 2},
+}
+_PLUS_CONF: dict[str, Any] = copy.deepcopy(_FAST_CONF)
+_PLUS_CONF["variant"] = "plus"
+_PLUS_CONF["coarse"].update({"nhead": 8, "attention": "linear", "n_topic_transformers": 2, "n_samples": 8})
+
+
+def default_conf(variant: str) -> dict[str, Any]:
+    """A fresh copy of the full published configuration of ``variant`` ('fast' or 'plus')."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown TopicFM variant {variant!r}; choose 'fast' or 'plus'")
+    return copy.deepcopy(_FAST_CONF if variant == "fast" else _PLUS_CONF)
+
+
+class TopicFM(nn.Module):
+    """TopicFM matcher network; ``forward`` takes and returns dicts of tensors (batch size 1)."""
+
+    def __init__(self, conf: dict[str, Any]) -> None:
+        super().__init__()
+        self.conf = copy.deepcopy(conf)
+        c = self.conf["coarse"]
+        self.backbone = FPN(conf["fpn"]["initial_dim"], conf["fpn"]["block_dims"])
+        self.coarse_net = TopicFormer(
+            d_model=c["d_model"],
+            nhead=c["nhead"],
+            attention=c["attention"],
+            n_topics=c["n_topics"],
+            n_seed_layers=c["n_seed_layers"],
+            n_topic_transformers=c["n_topic_transformers"],
+            n_samples=c["n_samples"],
+        )
+        f = self.conf["fine"]
+        self.fine_net = FineNetwork(f["d_model"], f["window"] ** 2, f["n_mlp_mixer_blocks"])
+
+    def forward(
+        self,
+        data: dict[str, torch.Tensor],
+        chunk_size: int | None = 1024,
+        return_conf_matrix: bool = False,
+    ) -> dict[str, torch.Tensor]:
+        """Match ``data['image0']`` and ``data['image1']`` ((1, 1, H, W), gray in [0, 1], sides % 16 == 0).
+
+        ``chunk_size``: rows per chunk of the memory-efficient coarse matching; None materialises
+        the full dual-softmax matrix (the authors' way). ``return_conf_matrix`` adds
+        ``conf_matrix`` (1, L, S) (computed in full: only for small inputs).
+        Returns ``mkpts0_c``/``mkpts1_c``, ``mkpts0_f``/``mkpts1_f`` ((M, 2) network-input
+        pixels, x first), ``mconf`` (M,), ``i_ids``/``j_ids`` (coarse cell indices),
+        ``topic_probs0``/``topic_probs1`` ((1, L, K) per-cell topic distributions), ``hw0_c``/``hw1_c``.
+        """
+        image0, image1 = data["image0"], data["image1"]
+        if image0.shape[0] != 1 or image1.shape[0] != 1:
+            raise ValueError("TopicFM forward takes one image pair (batch size 1)")
+        # One image at a time: identical results (BatchNorm in eval mode) and half the peak memory.
+        coarse0, fine0 = self.backbone(image0)
+        coarse1, fine1 = self.backbone(image1)
+        hw0_c, hw1_c = tuple(coarse0.shape[2:]), tuple(coarse1.shape[2:])
+        feat0 = coarse0.flatten(2).transpose(1, 2)
+        feat1 = coarse1.flatten(2).transpose(1, 2)
+        del coarse0, coarse1
+        feat0, feat1, prob0, prob1 = self.coarse_net(feat0, feat1)
+
+        thr, border = self.conf["match"]["thr"], self.conf["match"]["border_rm"]
+        out: dict[str, torch.Tensor] = {}
+        if chunk_size is None or return_conf_matrix:
+            conf = dual_softmax_matrix(feat0[0].float(), feat1[0].float())
+            if return_conf_matrix:
+                out["conf_matrix"] = conf.unsqueeze(0)
+        if chunk_size is None:
+            i_ids, j_ids, mconf_c = matches_from_matrix(conf, thr, border, hw0_c, hw1_c)
+        else:
+            i_ids, j_ids, mconf_c = chunked_mutual_matches(feat0[0], feat1[0], thr, border, hw0_c, hw1_c, chunk_size)
+
+        scale_c = image0.shape[2] / hw0_c[0]
+        mkpts0_c = cell_centres(i_ids, hw0_c, scale_c)
+        mkpts1_c = cell_centres(j_ids, hw1_c, image1.shape[2] / hw1_c[0])
+        window = self.conf["fine"]["window"]
+        stride = fine0.shape[2] // hw0_c[0]
+        win0 = crop_windows(fine0[0], i_ids, hw0_c[1], stride, window)
+        win1 = crop_windows(fine1[0], j_ids, hw1_c[1], stride, window)
+        if i_ids.numel() > 0:
+            win0, win1, score0 = self.fine_net(win0, win1)
+            offset0, offset1, mconf_f = refine(win0, win1, score0, window)
+        else:
+            offset0 = offset1 = mkpts0_c.new_zeros(0, 2)
+            mconf_f = mconf_c.new_zeros(0)
+        to_px0 = (window // 2) * image0.shape[2] / fine0.shape[2]
+        to_px1 = (window // 2) * image1.shape[2] / fine1.shape[2]
+        out.update(
+            {
+                "i_ids": i_ids,
+                "j_ids": j_ids,
+                "mkpts0_c": mkpts0_c,
+                "mkpts1_c": mkpts1_c,
+                "mkpts0_f": mkpts0_c + offset0.float() * to_px0,
+                "mkpts1_f": mkpts1_c + offset1.float() * to_px1,
+                "mconf": mconf_f.float() * mconf_c,
+                "topic_probs0": prob0,
+                "topic_probs1": prob1,
+                "hw0_c": torch.tensor(hw0_c),
+                "hw1_c": torch.tensor(hw1_c),
+            }
+        )
+        return out
+
+    def image_topics(self, image: torch.Tensor) -> torch.Tensor:
+        """Image-level topic distribution theta (K,) of ONE image (1, 1, H, W).
+
+        One backbone pass, context pooling of the topic tokens against this image's coarse
+        features alone, per-cell theta_i = softmax_k(<F_i, T_hat_k> / sqrt(C)), then
+        theta = L1-normalised sum over cells (Eq. covisible_topic_selection).
+        """
+        coarse, _ = self.backbone(image)
+        feat = coarse.flatten(2).transpose(1, 2)
+        seeds = self.coarse_net.pool_topics(feat)
+        prob = torch.softmax(self.coarse_net.topic_logits(feat, seeds), dim=-1)
+        return image_topic_distribution(prob)[0]
+
+
+def expected_state_dict_shapes(conf: dict[str, Any]) -> dict[str, tuple[int, ...]]:
+    """Key -> shape map of the state dict a TopicFM with ``conf`` holds (built on the meta device)."""
+    with torch.device("meta"):
+        model = TopicFM(conf)
+    return {k: tuple(v.shape) for k, v in model.state_dict().items()}
