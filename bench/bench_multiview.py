@@ -23,7 +23,6 @@ Each method's submission is scored with ``pipeline.evaluate.evaluate`` (IMC2023 
 from __future__ import annotations
 
 import argparse
-import csv
 import datetime
 import json
 import logging
@@ -36,7 +35,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -44,15 +42,16 @@ if str(REPO) not in sys.path:
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.layout import SUBMISSION_COLUMNS, Row, SceneInput, detect_layout  # noqa: E402
+from pipeline.layout import SceneInput, detect_layout  # noqa: E402
+from pipeline.mapping import best_model, poses_by_name  # noqa: E402
+from pipeline.reconstruct import STAGES  # noqa: E402
+from pipeline.submission import Pose, write_submission  # noqa: E402
 
 logger = logging.getLogger("bench_multiview")
 
-DEFAULT_TRAIN = Path("/work/shared/data/imc/train")
+DEFAULT_TRAIN = REPO.parent / "shared" / "data" / "imc" / "train"
 METHODS = ("ours-sift", "ours-topicfm", "colmap")
-OUR_STAGES = ("images", "pairs", "matches", "keypoints", "verification", "database", "mapping")
 COLMAP_STAGES = ("extract", "match+verify", "mapping")
-Pose = tuple[np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -68,55 +67,6 @@ class MethodResult:
     times: dict[str, float] = field(default_factory=dict)
     total_s: float = 0.0
     note: str = ""
-
-
-# --------------------------------------------------------------------------- submissions
-
-
-def format_values(a: np.ndarray) -> str:
-    """Row-major ';'-joined floats at full precision (the IMC submission cell format)."""
-    return ";".join(repr(float(x)) for x in np.asarray(a, dtype=np.float64).reshape(-1))
-
-
-def write_imc_submission(path: Path, rows: list[Row], poses: dict[tuple[str, str, str], Pose]) -> int:
-    """Write an IMC2023/2024 submission with one line per row; return how many rows had a pose.
-
-    ``poses`` maps (dataset, scene, image name) to world-to-camera (R, t); rows without a pose get
-    R = identity, t = 0 (the documented fallback for unregistered images).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    posed = 0
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.writer(fh, lineterminator="\n")
-        writer.writerow(SUBMISSION_COLUMNS)
-        for row in rows:
-            pose = poses.get((row.dataset, row.scene, row.name))
-            if pose is None:
-                R, t = np.eye(3), np.zeros(3)
-            else:
-                R, t = pose
-                posed += 1
-            writer.writerow([row.image_path, row.dataset, row.scene, format_values(R), format_values(t)])
-    os.replace(tmp, path)
-    return posed
-
-
-def model_poses(rec) -> dict[str, Pose]:
-    """World-to-camera (R, t) of every posed image of a pycolmap Reconstruction, by image name."""
-    out: dict[str, Pose] = {}
-    for _, image in rec.images.items():
-        if image.has_pose:
-            T = image.cam_from_world()
-            out[image.name] = (np.asarray(T.rotation.matrix(), np.float64), np.asarray(T.translation, np.float64))
-    return out
-
-
-def largest_model(models: dict) -> int | None:
-    """Key of the model with the most registered images (lowest key on ties), or None."""
-    if not models:
-        return None
-    return max(sorted(models), key=lambda k: models[k].num_reg_images())
 
 
 # --------------------------------------------------------------------------- COLMAP baseline
@@ -157,10 +107,10 @@ def colmap_scene(scene: SceneInput, work: Path, seed: int = 0, num_threads: int 
 
     with pycolmap.Database.open(str(db)) as database:
         verified = database.num_verified_image_pairs()
-    best = largest_model(models)
+    best = best_model(models)
     if best is None:
         return {}, times, f"no model ({verified} verified pairs)"
-    poses = model_poses(models[best])
+    poses = poses_by_name(models[best])
     note = f"{len(models)} model(s), {verified} verified pairs"
     return poses, times, note
 
@@ -255,7 +205,7 @@ def markdown_tables(results: list[MethodResult], means: dict[str, dict[str, floa
         if method in means:
             m = means[method]
             lines.append(f"| {method} | {_fmt(m.get('imc2023'))} | {_fmt(m.get('imc2024'))} |")
-    for title, methods, stages in (("our pipeline", ("ours-sift", "ours-topicfm"), OUR_STAGES),
+    for title, methods, stages in (("our pipeline", ("ours-sift", "ours-topicfm"), STAGES),
                                    ("COLMAP", ("colmap",), COLMAP_STAGES)):
         rows = [r for r in results if r.method in methods and r.times]
         if not rows:
@@ -340,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                                                        args.config, overrides)
         else:
             poses, method_results = run_colmap(layout, work / method, args.seed, args.num_threads)
-            write_imc_submission(submission, layout.rows, poses)
+            write_submission(submission, layout.rows, poses)
         means[method] = score(method_results, train, submission)
         results += method_results
 

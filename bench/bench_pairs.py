@@ -7,7 +7,7 @@ a pair is covisible at overlap t when both views see at least a fraction t of ea
 
     python bench/bench_pairs.py            # strategies at 60 views; pipeline: exhaustive 30, 50; retrieval 50, 100, 150
     python bench/bench_pairs.py --exhaustive-n 50 100 --retrieval-n 50 100 200   # the full comparison (~40 min here)
-    python bench/bench_pairs.py --imc /work/shared/data/imc/train   # also real scenes vs exhaustive-verified pairs
+    python bench/bench_pairs.py --imc ../shared/data/imc/train   # also real scenes vs exhaustive-verified pairs
 """
 
 from __future__ import annotations

@@ -46,7 +46,7 @@ from pipeline.metrics.twoview import (  # noqa: E402
 
 logger = logging.getLogger("bench_twoview")
 
-DEFAULT_PAIRS = Path("/work/shared/data/pairs")
+DEFAULT_PAIRS = REPO.parent / "shared" / "data" / "pairs"
 KINDS = ("scannet", "homography")
 
 

@@ -38,7 +38,7 @@ matcher:
     weights: weights/topicfm_fast.ckpt   # released checkpoint (topicfm_fast.ckpt / topicfm_plus.ckpt)
     variant: fast                        # fast | plus (must agree with the checkpoint)
     max_size: 1472                       # longest side fed to the network (the paper's IMC setting)
-    match_threshold: 0.2                 # coarse dual-softmax confidence threshold
+    match_threshold: 0.25                # coarse dual-softmax confidence threshold (the authors' test setting)
     device: auto                         # auto | cpu | cuda
     fp16: true                           # fp16 autocast on CUDA (ignored on CPU)
   sift:
@@ -50,10 +50,11 @@ matcher:
     contrast_threshold: 0.02
 
 merge:
-  # Per-pair matches are merged into one keypoint set per image so tracks form across pairs: each
-  # image's match positions are snapped to a grid of `cell_px` pixels (original image pixels), and
-  # each occupied cell keeps its best-scored position.
-  cell_px: 2.0
+  # Detector-free (TopicFM) per-pair matches are merged into one keypoint set per image so tracks
+  # form across pairs: each image's match positions are snapped to a grid of `cell_px` pixels
+  # (original image pixels), and each occupied cell keeps its best-scored position. SIFT keypoints
+  # are shared across pairs already and are not snapped.
+  cell_px: 1.0
 
 verification:
   # Fundamental matrix per pair with OpenCV USAC_MAGSAC on the merged keypoints.
@@ -80,6 +81,7 @@ mapping:
 
 run:
   seed: 0
+  colmap_log_level: 2     # pycolmap's glog level: 0 info, 1 warnings, 2 errors only
 
 fmatrix:
   # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.

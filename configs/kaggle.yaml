@@ -6,7 +6,7 @@ matcher:
     weights: /kaggle/input/topicfm-weights/topicfm_fast.ckpt
     variant: fast
     max_size: 1472
-    device: cuda
+    device: auto      # cuda when the session has a GPU
     fp16: true
 mapping:
   num_threads: 4

@@ -98,10 +98,50 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
     return config
 
 
+CHOICES = {
+    ("matcher", "name"): ("topicfm", "sift"),
+    ("matcher", "topicfm", "variant"): ("fast", "plus"),
+    ("mapping", "method"): ("incremental", "global"),
+}
+PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
+
+
+def _unknown_keys(config: dict, reference: dict, where: tuple[str, ...] = ()) -> list[str]:
+    out = []
+    for key, value in config.items():
+        if key not in reference:
+            out.append(".".join((*where, key)))
+        elif isinstance(value, dict) and isinstance(reference[key], dict):
+            out += _unknown_keys(value, reference[key], (*where, key))
+    return out
+
+
+def validate_config(config: dict, reference: dict, source: str) -> None:
+    """Refuse keys the default config does not have and values outside their documented choices."""
+    unknown = _unknown_keys(config, reference)
+    if unknown:
+        raise ConfigError(f"{source}: unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
+    for keys, allowed in CHOICES.items():
+        node = config
+        for k in keys:
+            node = node.get(k) if isinstance(node, dict) else None
+        if node is not None and node not in allowed:
+            raise ConfigError(f"{source}: {'.'.join(keys)} must be one of {', '.join(allowed)}, got {node!r}")
+    strategies = config.get("pairs", {}).get("strategies") or []
+    bad = [s for s in (strategies if isinstance(strategies, list) else [strategies]) if s not in PAIR_STRATEGIES]
+    if bad or not isinstance(strategies, list):
+        raise ConfigError(f"{source}: pairs.strategies must be a list of {', '.join(PAIR_STRATEGIES)}, got {strategies!r}")
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
-    """Load a config file (default: configs/default.yaml) and apply command-line overrides."""
-    config = load_config_file(path or DEFAULT_CONFIG)
-    return apply_overrides(config, overrides or [])
+    """Load a config file (default: configs/default.yaml), apply command-line overrides, validate."""
+    path = Path(path) if path else DEFAULT_CONFIG
+    config = load_config_file(path)
+    root = DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else path.parent / DEFAULT_CONFIG.name
+    validate_config(config, _read_yaml(root), str(path))
+    config = apply_overrides(config, overrides or [])
+    validate_config(config, _read_yaml(root), "command-line override")
+    return config
 
 
 def save_config(config: dict, path: str | Path) -> None:

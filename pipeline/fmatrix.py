@@ -37,12 +37,22 @@ def read_test_csv(path: Path) -> list[dict[str, str]]:
     """Read IMC2022 ``test.csv``, checking its columns."""
     if not path.is_file():
         raise FmatrixInputError(f"{path}: test.csv not found (IMC2022 layout: DIR/test.csv, DIR/test_images/<batch>/)")
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        missing = [c for c in TEST_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise FmatrixInputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(TEST_COLUMNS)}")
-        return [{c: row[c].strip() for c in TEST_COLUMNS} for row in reader]
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in TEST_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise FmatrixInputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(TEST_COLUMNS)}")
+            rows = []
+            for lineno, row in enumerate(reader, start=2):
+                if any(not (row.get(c) or "").strip() for c in TEST_COLUMNS):
+                    raise FmatrixInputError(f"{path}, line {lineno}: empty or missing value in {','.join(TEST_COLUMNS)}")
+                rows.append({c: row[c].strip() for c in TEST_COLUMNS})
+            return rows
+    except UnicodeDecodeError:
+        raise FmatrixInputError(f"{path}: not a UTF-8 text CSV") from None
+    except csv.Error as exc:
+        raise FmatrixInputError(f"{path}: malformed CSV: {exc}") from None
 
 
 def _image_name(folder: Path, image_id: str) -> str:

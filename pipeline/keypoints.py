@@ -4,7 +4,7 @@ Detector-free matchers (TopicFM) give each pair its own keypoint positions. Ever
 takes part in is snapped to a grid of ``cell_px`` original-image pixels; each occupied cell becomes
 one keypoint, placed at the best-scored position that fell in it. Each pair's matches then become
 index pairs into those keypoint sets, kept one-to-one (best score first). Detector-based matchers
-(SIFT) pass through unchanged apart from merging positions closer than a cell.
+(SIFT) keep their own keypoints: only identical positions are merged (``cell_px=None``).
 
 ``keypoints.h5``: ``/keypoints/<name>`` float32 (N, 2) and ``/scores/<name>`` float32 (N,) per image;
 ``/matches/<name0>/<name1>`` uint32 (M, 2) keypoint indices and ``/match_scores/<name0>/<name1>``.
@@ -27,13 +27,16 @@ from pipeline.pairs import Pair
 logger = logging.getLogger(__name__)
 
 
-def _cells(xy: np.ndarray, cell: float) -> np.ndarray:
-    """Integer grid cell id of each position (x major, y minor), as int64."""
+def _cells(xy: np.ndarray, cell: float | None) -> np.ndarray:
+    """Id of each position's grid cell (int64); with ``cell=None`` an id of the exact float32 position."""
+    if cell is None:
+        bits = np.ascontiguousarray(xy, dtype=np.float32).view(np.uint32).astype(np.uint64)
+        return (bits[:, 1] << np.uint64(32)) | bits[:, 0]
     q = np.floor(xy / cell).astype(np.int64)
     return q[:, 1] * (1 << 31) + q[:, 0]
 
 
-def merge_image_keypoints(xy: np.ndarray, score: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def merge_image_keypoints(xy: np.ndarray, score: np.ndarray, cell: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Snap positions to cells; return (cell ids sorted, keypoint xy per cell, best score per cell)."""
     ids = _cells(xy, cell)
     # Best score first within each cell; stable so ties keep the earliest position (deterministic).
@@ -54,8 +57,12 @@ def one_to_one(i0: np.ndarray, i1: np.ndarray, score: np.ndarray) -> np.ndarray:
     return np.sort(cand[np.sort(u1)])
 
 
-def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px: float) -> dict[str, int]:
-    """Build ``keypoints.h5`` from ``matches.h5``; return the number of keypoints and kept matches."""
+def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px: float | None) -> dict[str, int]:
+    """Build ``keypoints.h5`` from ``matches.h5``; return the number of keypoints and kept matches.
+
+    ``cell_px=None`` merges only identical positions (for detector-based matchers such as SIFT,
+    whose keypoints are already shared across pairs).
+    """
     per_image_xy: dict[str, list[np.ndarray]] = defaultdict(list)
     per_image_score: dict[str, list[np.ndarray]] = defaultdict(list)
     raw = read_all_matches(matches_path, pairs)
@@ -70,14 +77,14 @@ def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px
     keypoints: dict[str, np.ndarray] = {}
     scores: dict[str, np.ndarray] = {}
     for name in sorted(per_image_xy):
-        xy = np.concatenate(per_image_xy[name]).astype(np.float64)
+        xy = np.concatenate(per_image_xy[name]).astype(np.float32 if cell_px is None else np.float64)
         sc = np.concatenate(per_image_score[name]).astype(np.float64)
         cells[name], kp, s = merge_image_keypoints(xy, sc, cell_px)
         keypoints[name], scores[name] = kp.astype(np.float32), s.astype(np.float32)
 
     n_matches = 0
     with atomic_path(out_path, suffix=".h5") as tmp, h5py.File(tmp, "w") as fh:
-        fh.attrs["cell_px"] = cell_px
+        fh.attrs["cell_px"] = "exact" if cell_px is None else cell_px
         for name in sorted(keypoints):
             fh.create_dataset(f"keypoints/{name}", data=keypoints[name])
             fh.create_dataset(f"scores/{name}", data=scores[name])
@@ -87,8 +94,8 @@ def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px
                 idx = np.zeros((0, 2), np.uint32)
                 sc = np.zeros(0, np.float32)
             else:
-                i0 = np.searchsorted(cells[a], _cells(m["keypoints0"].astype(np.float64), cell_px))
-                i1 = np.searchsorted(cells[b], _cells(m["keypoints1"].astype(np.float64), cell_px))
+                i0 = np.searchsorted(cells[a], _cells(m["keypoints0"], cell_px))
+                i1 = np.searchsorted(cells[b], _cells(m["keypoints1"], cell_px))
                 keep = one_to_one(i0, i1, m["confidence"])
                 idx = np.stack([i0[keep], i1[keep]], axis=1).astype(np.uint32)
                 sc = m["confidence"][keep].astype(np.float32)
@@ -106,8 +113,7 @@ def read_keypoints(path: Path) -> dict[str, np.ndarray]:
         return {name: fh["keypoints"][name][()] for name in fh["keypoints"]}
 
 
-def read_merged_matches(path: Path, a: str, b: str) -> np.ndarray:
-    """One pair's merged matches as uint32 (M, 2) keypoint indices (empty when absent)."""
+def read_all_merged_matches(path: Path, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
+    """Merged matches (uint32 (M, 2) keypoint indices) of the ``pairs`` present in ``keypoints.h5``."""
     with h5py.File(path, "r") as fh:
-        key = f"matches/{a}/{b}"
-        return fh[key][()] if key in fh else np.zeros((0, 2), np.uint32)
+        return {(a, b): fh[f"matches/{a}/{b}"][()] for a, b in pairs if f"matches/{a}/{b}" in fh}

@@ -170,7 +170,7 @@ def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] 
     elif _has_images(root) or _has_images(root / "images"):
         folder = root if _has_images(root) else root / "images"
         name = root.resolve().name
-        layout = _build("folder", root, None, [(name, name, folder.parent if folder.name == "images" else folder)], sample)
+        layout = _build("folder", root, None, [(name, name, folder)], sample)
     else:
         raise LayoutError(
             f"{root}: no supported layout found: expected train/ or test/ with <dataset>/<scene>/images/ "
@@ -183,8 +183,9 @@ def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] 
         if unknown:
             raise LayoutError(f"{root}: unknown scene(s) {', '.join(sorted(unknown))}; found {', '.join(s.key for s in layout.scenes)}")
         layout.scenes = keep
-        keys = {s.key for s in keep}
-        layout.rows = [r for r in layout.rows if f"{r.dataset}/{r.scene}" in keys]
+        if layout.sample_submission is None:  # a sample submission's rows are all written (fallback poses)
+            keys = {s.key for s in keep}
+            layout.rows = [r for r in layout.rows if f"{r.dataset}/{r.scene}" in keys]
     return layout
 
 
@@ -207,8 +208,7 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
             if s is None:
                 if kind == "folder":
                     raise LayoutError(f"{sample}: row for {dataset}/{scene} but the input is one folder of images")
-                base = root / split if kind == "imc2023" else root / split
-                scene_dir = base / dataset / scene if kind == "imc2023" else base / scene
+                scene_dir = root / split / dataset / scene if kind == "imc2023" else root / split / scene
                 s = SceneInput(dataset, scene, _image_dir(kind, scene_dir))
                 s.problems.append(f"{scene_dir}: scene folder named in {sample.name} does not exist")
                 scenes[(dataset, scene)] = s

@@ -3,7 +3,8 @@
 ``matches.h5`` holds one group per pair, ``/<name0>/<name1>``, with ``keypoints0``, ``keypoints1``
 (float32 (N, 2), original-image pixels, pixel centres at integer coordinates) and ``confidence``.
 Work goes to ``<file>.partial`` first, one flushed pair at a time, so an interrupted run resumes
-from the pairs already matched; the file is renamed into place when every pair is present.
+from the pairs already matched. The file is renamed into place at the end of the stage; pairs that
+failed (an unreadable image) are retried by the next run.
 """
 
 from __future__ import annotations

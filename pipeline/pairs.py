@@ -144,7 +144,11 @@ def topic_pairs(image_dir: Path, names: list[str], conf: dict, matcher_conf: dic
 def pairs_signature(conf: dict, matcher_conf: dict | None) -> dict:
     """What the pairs depend on (the cache key): the pairs config, plus TopicFM's settings when ``topics`` is used."""
     if "topics" in (conf.get("strategies") or []):
-        return {"pairs": conf, "topicfm": (matcher_conf or {}).get("topicfm")}
+        topicfm = dict((matcher_conf or {}).get("topicfm") or {})
+        weights = Path(str(topicfm.get("weights") or ""))
+        # Whether the strategy can run at all is part of the key: adding the weights later must rerun it.
+        topicfm["weights_size"] = weights.stat().st_size if weights.is_file() else None
+        return {"pairs": conf, "topicfm": topicfm}
     return conf
 
 

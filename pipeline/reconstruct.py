@@ -27,7 +27,7 @@ from pipeline.atomic import write_text_atomic
 from pipeline.config import ConfigError, config_hash, load_config, save_config
 from pipeline.database import CameraPrior, write_database
 from pipeline.images import ImageError, exif_focal_pixels, image_size
-from pipeline.keypoints import merge_matches, read_keypoints
+from pipeline.keypoints import merge_matches, read_all_merged_matches, read_keypoints
 from pipeline.layout import DataLayout, LayoutError, SceneInput, detect_layout
 from pipeline.mapping import best_model, load_models, poses_by_name, run_mapping
 from pipeline.match_pairs import match_pairs
@@ -86,7 +86,7 @@ class MatcherProvider:
     def get(self, config: dict | None = None) -> Matcher:
         """The matcher for ``config`` (default: the run's config)."""
         conf = (config or self.config)["matcher"]
-        key = config_hash(conf)
+        key = config_hash(conf["name"], conf.get(conf["name"]), conf["sift"])  # only what the matcher reads
         if self._matcher is None or key != self._key:
             self._matcher, self._key = self._build(conf), key
         return self._matcher
@@ -166,19 +166,20 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     # Pairs
     pairs_path = work / "pairs.txt"
     pairs_key = config_hash(names, pairs_signature(config["pairs"], config["matcher"]))
+
+    def compute_pairs() -> dict:
+        pairs, counts = select_pairs(scene.image_dir, names, config["pairs"], config["matcher"])
+        write_pairs(pairs_path, pairs)
+        return {"counts": counts}
+
     with _timed(result, "pairs"):
-        if stages.is_done(pairs_path, pairs_key):
-            pairs, result.status["pairs"] = read_pairs(pairs_path), "cached"
-        else:
-            pairs, counts = select_pairs(scene.image_dir, names, config["pairs"], config["matcher"])
-            write_pairs(pairs_path, pairs)
-            stages.mark_done(pairs_path, pairs_key, counts=counts)
-            result.status["pairs"] = "computed"
+        result.status["pairs"] = stages.run_stage(pairs_path, pairs_key, compute_pairs)
+        pairs = read_pairs(pairs_path)
     result.pairs = len(pairs)
     if stop_after == "pairs":
         return result
 
-    # Matches
+    # Matches (resumable pair by pair inside match_pairs)
     matcher = matchers.get(config)
     signature = matcher.signature()
     matches_path = work / f"matches-{matcher.name}-{config_hash(signature)}.h5"
@@ -189,16 +190,14 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     if stop_after == "matches":
         return result
 
-    # Merged keypoints
+    # Merged keypoints: detector-based matchers already share keypoints across pairs.
     kp_path = work / "keypoints.h5"
-    kp_key = config_hash(pairs_key, signature, config["merge"])
+    cell_px = None if getattr(matcher, "shares_keypoints", False) else float(config["merge"]["cell_px"])
+    kp_key = config_hash(pairs_key, signature, cell_px)
     with _timed(result, "keypoints"):
-        if stages.is_done(kp_path, kp_key):
-            result.status["keypoints"] = "cached"
-        else:
-            info = merge_matches(matches_path, pairs, kp_path, float(config["merge"]["cell_px"]))
-            stages.mark_done(kp_path, kp_key, **info)
-            result.status["keypoints"] = "computed"
+        result.status["keypoints"] = stages.run_stage(
+            kp_path, kp_key, lambda: merge_matches(matches_path, pairs, kp_path, cell_px)
+        )
     if stop_after == "keypoints":
         return result
 
@@ -206,12 +205,10 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     ver_path = work / "verified.h5"
     ver_key = config_hash(kp_key, config["verification"], config["run"]["seed"])
     with _timed(result, "verification"):
-        if stages.is_done(ver_path, ver_key):
-            result.status["verification"] = "cached"
-        else:
-            info = verify_pairs(kp_path, pairs, ver_path, config["verification"], seed=int(config["run"]["seed"]))
-            stages.mark_done(ver_path, ver_key, **info)
-            result.status["verification"] = "computed"
+        result.status["verification"] = stages.run_stage(
+            ver_path, ver_key,
+            lambda: verify_pairs(kp_path, pairs, ver_path, config["verification"], seed=int(config["run"]["seed"])),
+        )
         verified = read_verified(ver_path)
     result.pairs_verified = len(verified)
     if stop_after == "verification":
@@ -221,36 +218,30 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     db_path = work / "database.db"
     cam = config["cameras"]
     db_key = config_hash(ver_key, cam, {n: asdict(p) for n, p in priors.items()})
-    with _timed(result, "database"):
-        if stages.is_done(db_path, db_key):
-            result.status["database"] = "cached"
-        else:
-            import h5py
 
-            keypoints = read_keypoints(kp_path)
-            with h5py.File(kp_path, "r") as fh:
-                raw = {(a, b): fh[f"matches/{a}/{b}"][()] for a, b in pairs if f"matches/{a}/{b}" in fh}
-            info = write_database(db_path, priors, keypoints, raw, verified, cam["model"], bool(cam["shared"]))
-            stages.mark_done(db_path, db_key, **info)
-            result.status["database"] = "computed"
+    def compute_database() -> dict:
+        raw = read_all_merged_matches(kp_path, pairs)
+        return write_database(db_path, priors, read_keypoints(kp_path), raw, verified, cam["model"], bool(cam["shared"]))
+
+    with _timed(result, "database"):
+        result.status["database"] = stages.run_stage(db_path, db_key, compute_database)
     if stop_after == "database":
         return result
 
     # Mapping
     sparse = work / "sparse"
     map_key = config_hash(db_key, config["mapping"])
+
+    def compute_mapping() -> dict:
+        if not verified:
+            sparse.mkdir()
+            return {"models": {}}
+        models = run_mapping(db_path, scene.image_dir, sparse, config["mapping"])
+        return {"models": {k: m.num_reg_images() for k, m in models.items()}}
+
     with _timed(result, "mapping"):
-        if stages.is_done(sparse, map_key):
-            models = load_models(sparse)
-            result.status["mapping"] = "cached"
-        else:
-            if not verified:
-                models = {}
-                sparse.mkdir(exist_ok=True)
-            else:
-                models = run_mapping(db_path, scene.image_dir, sparse, config["mapping"])
-            stages.mark_done(sparse, map_key, models={k: m.num_reg_images() for k, m in models.items()})
-            result.status["mapping"] = "computed"
+        result.status["mapping"] = stages.run_stage(sparse, map_key, compute_mapping)
+        models = load_models(sparse)
     result.models = len(models)
     result.best_model = best_model(models)
     if result.best_model is not None:
@@ -301,7 +292,7 @@ class RunSummary:
     def table(self) -> str:
         """The per-scene summary as a Markdown table."""
         head = "| scene | images | pairs | matched | verified | registered | " + " | ".join(STAGES) + " | notes |"
-        sep = "|" + "---|" * (8 + len(STAGES))
+        sep = "|" + "---|" * (7 + len(STAGES))
         lines = [head, sep]
         for s in self.scenes:
             times = " | ".join(f"{s.times[k]:.1f}s" if k in s.times else "-" for k in STAGES)

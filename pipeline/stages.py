@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -35,15 +36,6 @@ def mark_done(output: str | Path, key: str, **info: Any) -> None:
     write_text_atomic(_sidecar(Path(output)), json.dumps({"key": key, **info}, indent=1, sort_keys=True, default=str))
 
 
-def done_info(output: str | Path) -> dict:
-    """The info recorded by ``mark_done`` (empty when the stage has not completed)."""
-    meta = _sidecar(Path(output))
-    try:
-        return json.loads(meta.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
-        return {}
-
-
 def invalidate(output: str | Path) -> None:
     """Remove an output (file or folder) and its sidecar before recomputing it."""
     output = Path(output)
@@ -54,3 +46,17 @@ def invalidate(output: str | Path) -> None:
         shutil.rmtree(output)
     elif output.exists():
         output.unlink()
+
+
+def run_stage(output: str | Path, key: str, compute: Callable[[], dict]) -> str:
+    """Reuse ``output`` when it is done for ``key`` ("cached"); else clear it, ``compute()`` it, mark it done.
+
+    ``compute`` writes ``output`` and returns info recorded in the sidecar. Clearing first means a
+    crash mid-stage can never leave an output paired with an older run's key.
+    """
+    if is_done(output, key):
+        return "cached"
+    invalidate(output)
+    info = compute()
+    mark_done(output, key, **(info or {}))
+    return "computed"

@@ -102,15 +102,50 @@ def test_sample_submission_decides_rows_and_order(synth_images: Path, tmp_path: 
     assert any("does not exist" in p for p in by_key["d/missing"].problems)
 
 
-def test_malformed_sample_submission_is_a_clear_error(synth_images: Path, tmp_path: Path, caplog, capsys) -> None:
+def test_malformed_sample_submission_is_a_clear_error(synth_images: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
     _scene(tmp_path, "d", "s", sorted(synth_images.glob("*.png"))[:2])
     bad = tmp_path / "sample_submission.csv"
     bad.write_text("image,dataset,scene_name\nd/s/images/0000.png,d,s\n")
-    with caplog.at_level(logging.ERROR):
-        code = main(["reconstruct", "--data", str(tmp_path), "--out", str(tmp_path / "o.csv"), "--work", str(tmp_path / "w"), "--matcher", "sift"])
-    assert code == 2
-    assert str(bad) in caplog.text and "missing column(s) image_path" in caplog.text
-    assert "Traceback" not in capsys.readouterr().err
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "reconstruct", "--data", str(tmp_path), "--out", str(tmp_path / "o.csv"),
+         "--work", str(tmp_path / "w"), "--matcher", "sift"],
+        capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], timeout=300,
+    )
+    assert proc.returncode == 2
+    assert str(bad) in proc.stderr and "missing column(s) image_path" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "o.csv").exists()
+
+
+def test_scene_filter_keeps_every_sample_submission_row(synth_images: Path, tmp_path: Path) -> None:
+    images = sorted(synth_images.glob("*.png"))
+    for scene in ("a", "b"):
+        _scene(tmp_path, "d", scene, images[:3])
+    with open(tmp_path / "sample_submission.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"])
+        for scene in ("a", "b"):
+            for p in images[:3]:
+                w.writerow([f"d/{scene}/images/{p.name}", "d", scene, "0", "0"])
+    out = tmp_path / "sub.csv"
+    summary = run(tmp_path, out, fast_config(), work=tmp_path / "work", split="train", scenes=["d/a"])
+    assert [s.key for s in summary.scenes] == ["d/a"]
+    assert len(_rows(out)) == 6  # scene b was not run but keeps its (fallback) rows
+
+
+def test_no_verified_pairs_never_reuses_an_older_model(synth_images: Path, tmp_path: Path) -> None:
+    images = sorted(synth_images.glob("*.png"))
+    _scene(tmp_path, "d", "s", images)
+    out, work = tmp_path / "sub.csv", tmp_path / "work"
+    assert run(tmp_path, out, fast_config(), work=work).scenes[0].registered == len(images)
+    strict = load_config("configs/fast_cpu.yaml", ["matcher.sift.max_keypoints=2000", "verification.min_inliers=100000"])
+    for _ in range(2):  # computed, then cached: both must give no model
+        res = run(tmp_path, out, strict, work=work).scenes[0]
+        assert res.registered == 0 and res.pairs_verified == 0
+        assert not list((work / "d" / "s" / "sparse").iterdir())
 
 
 def test_unknown_config_key_is_a_clear_error(tmp_path: Path, caplog) -> None:

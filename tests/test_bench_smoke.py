@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from pipeline.submission import write_submission
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,7 +55,7 @@ def _read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def test_submission_writer_fills_unregistered_images_with_identity(synth6: Path, tmp_path: Path) -> None:
+def test_pipeline_submission_writer_fills_unregistered_images_with_identity(synth6: Path, tmp_path: Path) -> None:
     layout = detect_layout(synth6, split="train")
     rows = layout.rows
     assert len(rows) == 6
@@ -61,7 +63,7 @@ def test_submission_writer_fills_unregistered_images_with_identity(synth6: Path,
     t = np.array([1.5, -2.0, 0.25])
     poses = {(r.dataset, r.scene, r.name): (R, t) for r in rows[:4]}  # two images "unregistered"
     out = tmp_path / "sub.csv"
-    assert bench_multiview.write_imc_submission(out, rows, poses) == 4
+    write_submission(out, rows, poses)
     written = _read_rows(out)
     assert list(written[0]) == ["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"]
     assert [w["image_path"] for w in written] == [r.image_path for r in rows]
@@ -81,8 +83,10 @@ def test_colmap_baseline_on_synthetic_scene_writes_every_row(synth6: Path, tmp_p
     assert set(res.times) == {"extract", "match+verify", "mapping"}
     assert res.registered >= 3, res
     out = tmp_path / "sub.csv"
-    assert bench_multiview.write_imc_submission(out, layout.rows, poses) == res.registered
+    write_submission(out, layout.rows, poses)
     written = _read_rows(out)
+    identity = "1.0;0.0;0.0;0.0;1.0;0.0;0.0;0.0;1.0"
+    assert sum(w["rotation_matrix"] != identity for w in written) == res.registered
     assert sorted(w["image_path"] for w in written) == sorted(r.image_path for r in layout.rows)
     score = evaluate(synth6 / "train" / "train_labels.csv", synth6 / "train" / "train_thresholds.csv", out,
                      metric="imc2023")

@@ -45,6 +45,16 @@ def test_plain_folder(tmp_path: Path) -> None:
     assert layout.scenes[0].key == "photos/photos"
 
 
+def test_folder_with_an_images_subfolder(tmp_path: Path) -> None:
+    _img(tmp_path / "scene" / "images" / "a.jpg")
+    _img(tmp_path / "scene" / "images" / "b.jpg")
+    for root in (tmp_path / "scene", tmp_path / "scene" / "images"):
+        layout = detect_layout(root)
+        assert layout.kind == "folder" and [r.name for r in layout.rows] == ["a.jpg", "b.jpg"], root
+        assert layout.scenes[0].image_dir == tmp_path / "scene" / "images"
+        assert not layout.scenes[0].problems
+
+
 def test_imc2025_flat_layout_is_refused_with_a_reason(tmp_path: Path) -> None:
     _img(tmp_path / "train" / "amy_gardens" / "a.png")
     with pytest.raises(LayoutError, match="IMC2025.*not supported yet"):

@@ -211,9 +211,13 @@ def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.Lo
 
 def test_unknown_strategy_or_key_is_a_clear_error(arc) -> None:
     scene, _ = arc
-    with pytest.raises(ValueError, match="unknown pair strategies.*netvlad"):
-        select_pairs(scene.image_dir, scene.names, pairs_conf("strategies=[netvlad]"))
+    with pytest.raises(ValueError, match="pairs.strategies must be a list of.*netvlad"):
+        pairs_conf("strategies=[netvlad]")  # refused by load_config before anything runs
     conf = pairs_conf()
-    conf["retrieval"]["topk"] = 3  # a YAML typo (config files are not checked against the defaults)
+    conf["strategies"] = ["netvlad"]
+    with pytest.raises(ValueError, match="unknown pair strategies.*netvlad"):
+        select_pairs(scene.image_dir, scene.names, conf)
+    conf = pairs_conf()
+    conf["retrieval"]["topk"] = 3  # a typo that bypassed load_config's validation
     with pytest.raises(ValueError, match="pairs.retrieval.*topk"):
         select_pairs(scene.image_dir, scene.names, conf)

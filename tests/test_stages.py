@@ -94,3 +94,31 @@ def test_exif_focal_length_becomes_the_prior(tmp_path: Path) -> None:
     image.save(tmp_path / "without.jpg")
     assert exif_focal_pixels(tmp_path / "with.jpg", 400, 300) == pytest.approx(400.0)
     assert exif_focal_pixels(tmp_path / "without.jpg", 400, 300) is None
+
+
+def test_sixteen_bit_and_rgba_images_read_as_full_range_uint8(tmp_path: Path) -> None:
+    import cv2
+
+    from pipeline.images import read_image
+
+    ramp = (np.arange(64 * 64).reshape(64, 64) % 4096).astype(np.uint16)  # 12-bit data in 16-bit PNG
+    cv2.imwrite(str(tmp_path / "deep.png"), ramp)
+    gray = read_image(tmp_path / "deep.png", grayscale=True)
+    assert gray.dtype == np.uint8 and gray.max() == 255 and gray.min() == 0
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[..., 2] = 200  # red in BGRA
+    cv2.imwrite(str(tmp_path / "rgba.png"), rgba)
+    rgb = read_image(tmp_path / "rgba.png")
+    assert rgb.shape == (8, 8, 3) and rgb[0, 0].tolist() == [200, 0, 0]
+
+
+def test_exact_merging_for_detector_keypoints(tmp_path: Path) -> None:
+    pairs = {
+        ("A", "B"): (np.array([[10.0, 10.0], [10.5, 10.5]], np.float32), np.array([[5.0, 5.0], [5.5, 5.5]], np.float32),
+                     np.array([0.5, 0.4], np.float32)),
+    }
+    _write_matches(tmp_path / "m.h5", pairs)
+    info = merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k.h5", cell_px=None)
+    assert info == {"keypoints": 4, "matches": 2}  # 0.5 px apart: kept apart without a grid
+    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5", cell_px=2.0)
+    assert len(read_keypoints(tmp_path / "k2.h5")["A"]) == 1

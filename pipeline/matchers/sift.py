@@ -46,6 +46,7 @@ class SiftMatcher:
     """SIFT (optionally RootSIFT) matcher; ``extract`` + ``match_features`` let callers cache features."""
 
     name = "sift"
+    shares_keypoints = True  # the same detections serve every pair: merging needs no grid
 
     def __init__(self, **conf: Any) -> None:
         unknown = set(conf) - set(default_conf)
