@@ -229,6 +229,12 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
                 row = Row(image_path, dataset, scene, path.name)
                 s.rows.append(row)
                 rows.append(row)
+    if sample is not None:  # scenes the sample submission does not ask for are not run
+        skipped = sorted(k for k, s in scenes.items() if not s.rows)
+        if skipped:
+            logger.info("%d scene folder(s) not in %s, skipped: %s", len(skipped), sample.name,
+                        ", ".join("/".join(k) for k in skipped))
+        scenes = {k: s for k, s in scenes.items() if s.rows}
     for s in scenes.values():
         if s.image_dir.is_dir() and not s.rows:
             s.problems.append(f"{s.image_dir}: empty scene (no images)")

@@ -10,6 +10,7 @@ multiples of 16).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,15 @@ def network_size(width: int, height: int, max_size: int | None) -> tuple[int, in
     )
 
 
+def file_sha1(path: str | Path) -> str:
+    """SHA-1 of a file's bytes (the identity of a checkpoint in cache keys)."""
+    digest = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def to_original(points: torch.Tensor, sx: float, sy: float) -> np.ndarray:
     """Map (N, 2) network-input pixel coordinates to the original image: (x + 0.5) * s - 0.5, float32."""
     xy = points.double().cpu().numpy()
@@ -76,6 +86,7 @@ class TopicFMMatcher:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
         self.model = self._build_model().to(self.device)
+        self._weights_digest = file_sha1(self.conf["weights"]) if self.conf["weights"] is not None else None
         self.model.conf["match"]["thr"] = float(self.conf["match_threshold"])
         self.fp16 = bool(self.conf["fp16"]) and self.device.type == "cuda"
 
@@ -107,10 +118,8 @@ class TopicFMMatcher:
         if weights is None:
             sig["weights"] = "random_init(seed=0)"
         else:
-            stat = Path(weights).stat()
-            sig.update(
-                {"weights": str(Path(weights).resolve()), "weights_size": stat.st_size, "weights_mtime": stat.st_mtime}
-            )
+            # The file's content, not its place or time: a copied or re-mounted checkpoint keeps the cache.
+            sig["weights_sha1"] = self._weights_digest
         return sig
 
     def _prepare(self, image: np.ndarray) -> tuple[torch.Tensor, float, float]:
