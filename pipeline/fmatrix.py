@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import logging
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_text_atomic
+from pipeline.atomic import write_csv_atomic
 from pipeline.config import ConfigError, config_hash, load_config
 from pipeline.images import IMAGE_EXTENSIONS
 from pipeline.match_pairs import match_pairs, read_all_matches
@@ -89,12 +88,8 @@ def run(data: Path, out: Path, config: dict, work: Path) -> dict[str, int]:
             m = matches[(a, b)]
             F, _ = estimate_fundamental(m["keypoints0"], m["keypoints1"], conf["threshold_px"], conf["confidence"], conf["max_iters"], int(config["run"]["seed"]))
             results[sample_id] = F if F is not None else np.zeros((3, 3))
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(["sample_id", "fundamental_matrix"])
-    for row in rows:
-        writer.writerow([row["sample_id"], format_fmatrix(results[row["sample_id"]])])
-    write_text_atomic(out, buf.getvalue())
+    write_csv_atomic(out, ["sample_id", "fundamental_matrix"],
+                     ([row["sample_id"], format_fmatrix(results[row["sample_id"]])] for row in rows))
     zero = sum(1 for F in results.values() if not np.any(F))
     if matchers.fallback:
         logger.warning("NOTE: %s", matchers.fallback)

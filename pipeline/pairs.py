@@ -129,10 +129,6 @@ def topic_pairs(image_dir: Path, names: list[str], conf: dict, matcher_conf: dic
         return None
     if not has_weights:
         tconf["weights"] = None
-    if tconf.get("device", "auto") == "auto":
-        import torch
-
-        tconf["device"] = "cuda" if torch.cuda.is_available() else "cpu"
     from pipeline.images import read_image
     from pipeline.matchers import load_matcher
 

@@ -108,11 +108,7 @@ class MatcherProvider:
                     logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
                     logger.warning("!" * 80)
                 return load_matcher("sift", **conf["sift"])
-            if tconf.get("device") == "auto":
-                import torch
-
-                tconf["device"] = "cuda" if torch.cuda.is_available() else "cpu"
-            return load_matcher("topicfm", **tconf)
+            return load_matcher("topicfm", **tconf)  # resolves device "auto" itself
         return load_matcher(name, **conf.get(name, {}))
 
 

@@ -7,13 +7,11 @@ R = identity, t = zero.
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_text_atomic
+from pipeline.atomic import write_csv_atomic
 from pipeline.layout import SUBMISSION_COLUMNS, Row
 
 Pose = tuple[np.ndarray, np.ndarray]
@@ -25,17 +23,15 @@ def format_array(a: np.ndarray) -> str:
     return ";".join(repr(float(x)) for x in np.asarray(a, dtype=np.float64).reshape(-1))
 
 
-def submission_text(rows: list[Row], poses: dict[tuple[str, str, str], Pose]) -> str:
-    """CSV text for ``rows``; ``poses`` maps (dataset, scene, image name) to (R, t)."""
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(SUBMISSION_COLUMNS)
+def submission_rows(rows: list[Row], poses: dict[tuple[str, str, str], Pose]) -> list[list[str]]:
+    """The CSV rows for ``rows``; ``poses`` maps (dataset, scene, image name) to (R, t)."""
+    out = []
     for row in rows:
         R, t = poses.get((row.dataset, row.scene, row.name), FALLBACK_POSE)
-        writer.writerow([row.image_path, row.dataset, row.scene, format_array(R), format_array(t)])
-    return buf.getvalue()
+        out.append([row.image_path, row.dataset, row.scene, format_array(R), format_array(t)])
+    return out
 
 
 def write_submission(path: str | Path, rows: list[Row], poses: dict[tuple[str, str, str], Pose]) -> None:
     """Write the submission CSV atomically."""
-    write_text_atomic(path, submission_text(rows, poses))
+    write_csv_atomic(path, SUBMISSION_COLUMNS, submission_rows(rows, poses))

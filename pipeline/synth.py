@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import io
 import json
 import logging
 import math
@@ -48,7 +47,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.atomic import atomic_path
+from pipeline.atomic import atomic_path, write_csv_atomic, write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -431,18 +430,7 @@ def _merge_csv(path: Path, columns: list[str], rows: list[list[str]], dataset: s
                 raise ValueError(f"{path}: unexpected header {header}, expected {columns}")
             kept = [row for row in reader if row and (row[0], row[1]) != (dataset, scene)]
     merged = sorted(kept + rows, key=lambda row: (row[0], row[1]))  # stable: keeps image order within a scene
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(columns)
-    writer.writerows(merged)
-    _write_atomic(path, buffer.getvalue().encode("utf-8"))
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    """Write bytes atomically, readable by everyone (the temporary file from mkstemp is 0600)."""
-    with atomic_path(path, suffix=path.suffix) as tmp:
-        tmp.write_bytes(data)
-        tmp.chmod(0o644)
+    write_csv_atomic(path, columns, merged)
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
@@ -450,7 +438,8 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"{path}: PNG encoding failed")
-    _write_atomic(path, data.tobytes())
+    with atomic_path(path, suffix=path.suffix) as tmp:
+        tmp.write_bytes(data.tobytes())
 
 
 def _scene_to_json(scene: SynthScene) -> str:
@@ -538,7 +527,7 @@ def make_scene(
     for stale in sorted(set(p.name for p in result.image_dir.glob("*.png")) - set(names)):
         (result.image_dir / stale).unlink()
         logger.info("removed stale image %s", result.image_dir / stale)
-    _write_atomic(result.scene_json, _scene_to_json(result).encode("utf-8"))
+    write_text_atomic(result.scene_json, _scene_to_json(result))
     _write_csvs(result)
     logger.info("synth: wrote %d images (%dx%d) to %s; labels %s, thresholds %s, calibration %s, scene %s",
                 n_images, width, height, result.image_dir, result.labels_csv, result.thresholds_csv,

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline.metrics.rotations import camera_centres as metric_camera_centres
+
 from pipeline.images import read_image
 from pipeline.match_pairs import read_all_matches
 from pipeline.pairs import Pair, read_pairs
@@ -138,8 +140,7 @@ def camera_centres(poses: PoseMap) -> tuple[list[str], np.ndarray, np.ndarray, n
     R = np.array([np.asarray(poses[n][0], dtype=np.float64).reshape(3, 3) for n in names]).reshape(-1, 3, 3)
     t = np.array([np.asarray(poses[n][1], dtype=np.float64).reshape(3) for n in names]).reshape(-1, 3)
     Rt = np.transpose(R, (0, 2, 1))
-    centres = -np.einsum("nij,nj->ni", Rt, t)
-    return names, centres, Rt[:, :, 2], -Rt[:, :, 1]
+    return names, metric_camera_centres(R, t), Rt[:, :, 2], -Rt[:, :, 1]
 
 
 def top_down_basis(up_vectors: np.ndarray) -> np.ndarray:
