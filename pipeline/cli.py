@@ -14,7 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("pipeline.reconstruct", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
     "fmatrix": ("pipeline.fmatrix", "IMC2022: one fundamental matrix per test.csv pair"),
     "synth": ("pipeline.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
-    "evaluate": ("pipeline.evaluate", "score a submission with the IMC2022-2025 metrics"),
+    "evaluate": ("pipeline.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),
     "pairs": ("pipeline.pairs", "select image pairs for one folder of images (exhaustive / retrieval / ...)"),
 }
 

@@ -55,6 +55,7 @@ class SceneResult:
     registered: int = 0
     models: int = 0
     best_model: int | None = None
+    model_dir: str | None = None  # the COLMAP model of the result: WORK/<dataset>/<scene>/sparse/<best>
     times: dict[str, float] = field(default_factory=dict)
     status: dict[str, str] = field(default_factory=dict)
     problems: list[str] = field(default_factory=list)
@@ -241,6 +242,7 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     result.models = len(models)
     result.best_model = best_model(models)
     if result.best_model is not None:
+        result.model_dir = str(sparse / str(result.best_model))
         result.poses = poses_by_name(models[result.best_model])
         result.registered = len(result.poses)
     else:
@@ -345,8 +347,9 @@ def run(
         for name, pose in res.poses.items():
             poses[(scene.dataset, scene.scene, name)] = pose
         write_submission(out, layout.rows, poses)
-        logger.info("scene %s: %d/%d registered (%s)", scene.key, res.registered, res.images,
-                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
+        logger.info("scene %s: %d/%d registered (%s)%s", scene.key, res.registered, res.images,
+                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()),
+                    f"; model {res.model_dir}" if res.model_dir else "")
     summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
                          time.perf_counter() - t0, layout.split)
     write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))

@@ -39,6 +39,7 @@ def test_end_to_end_registers_every_image_with_high_maa(synth_root: Path, full_r
     (scene,) = summary.scenes
     assert scene.error is None and not scene.problems
     assert scene.registered == N_IMAGES
+    assert scene.model_dir and Path(scene.model_dir, "images.bin").exists()
     assert scene.pairs == N_IMAGES * (N_IMAGES - 1) // 2
     assert scene.pairs_verified >= N_IMAGES - 1
     labels = synth_root / "train" / "train_labels.csv"
