@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pipeline.atomic import atomic_path
-from pipeline.keypoints import read_keypoints
+from pipeline.keypoints import read_all_merged_matches, read_keypoints
 from pipeline.pairs import Pair
 
 logger = logging.getLogger(__name__)
@@ -49,12 +49,12 @@ def verify_pairs(keypoints_path: Path, pairs: list[Pair], out_path: Path, conf: 
     """Verify every pair's merged matches; write ``verified.h5`` atomically; return counts."""
     conf = {**default_conf, **conf}
     keypoints = read_keypoints(keypoints_path)
+    merged = read_all_merged_matches(keypoints_path, pairs)
     kept = 0
-    with h5py.File(keypoints_path, "r") as kfh, atomic_path(out_path, suffix=".h5") as tmp, h5py.File(tmp, "w") as fh:
+    with atomic_path(out_path, suffix=".h5") as tmp, h5py.File(tmp, "w") as fh:
         for a, b in tqdm(pairs, desc="verify", unit="pair", leave=False):
-            key = f"matches/{a}/{b}"
-            matches = kfh[key][()] if key in kfh else np.zeros((0, 2), np.uint32)
-            if len(matches) < conf["min_inliers"]:
+            matches = merged.get((a, b))
+            if matches is None or len(matches) < conf["min_inliers"]:
                 continue
             pts0 = keypoints[a][matches[:, 0]]
             pts1 = keypoints[b][matches[:, 1]]
