@@ -8,7 +8,8 @@ For every scene of an IMC2023-layout ``train`` folder, in one invocation:
 * ``ours-topicfm``: the same with ``matcher.name=topicfm`` when ``--topicfm-weights`` names an
   existing file; otherwise the row says "weights not available" (the pipeline would silently fall
   back to SIFT, which would be mislabelled here).
-* ``colmap``: COLMAP through pycolmap with its defaults: ``extract_features`` (CPU SIFT),
+* ``colmap`` (one camera per scene, ``CameraMode.SINGLE``) and ``colmap-auto`` (COLMAP's default
+  ``CameraMode.AUTO``): COLMAP through pycolmap with its defaults: ``extract_features`` (CPU SIFT),
   ``match_exhaustive`` (matching + COLMAP's geometric verification), ``incremental_mapping`` with
   defaults except ``min_model_size=3``, a fixed ``random_seed`` and ``num_threads``. Its largest model
   becomes an IMC submission (unregistered images: R = identity, t = 0).
@@ -35,7 +36,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
@@ -50,7 +50,8 @@ from pipeline.submission import Pose, write_submission  # noqa: E402
 logger = logging.getLogger("bench_multiview")
 
 DEFAULT_TRAIN = REPO.parent / "shared" / "data" / "imc" / "train"
-METHODS = ("ours-sift", "ours-topicfm", "colmap")
+METHODS = ("ours-sift", "ours-topicfm", "colmap", "colmap-auto")
+COLMAP_CAMERA_MODES = {"colmap": "SINGLE", "colmap-auto": "AUTO"}  # one camera per scene; COLMAP's automatic grouping
 COLMAP_STAGES = ("extract", "match+verify", "mapping")
 
 
@@ -72,8 +73,10 @@ class MethodResult:
 # --------------------------------------------------------------------------- COLMAP baseline
 
 
-def colmap_scene(scene: SceneInput, work: Path, seed: int = 0, num_threads: int = 2) -> tuple[dict[str, Pose], dict[str, float], str]:
-    """Run COLMAP's default pipeline on one scene in ``work``; return (poses by name, stage times, note)."""
+def colmap_scene(scene: SceneInput, work: Path, seed: int = 0, num_threads: int = 2,
+                 camera_mode: str = "SINGLE") -> tuple[dict[str, Pose], dict[str, float], str]:
+    """Run COLMAP's default pipeline on one scene in ``work`` with ``pycolmap.CameraMode[camera_mode]``;
+    return (poses by name, stage times, note)."""
     import pycolmap
 
     if work.exists():
@@ -85,9 +88,11 @@ def colmap_scene(scene: SceneInput, work: Path, seed: int = 0, num_threads: int 
     pycolmap.logging.minloglevel = 1  # warnings and errors only
 
     t0 = time.perf_counter()
-    # Defaults: CameraMode.AUTO, SIMPLE_RADIAL, FeatureExtractionOptions() (SIFT, 8192 features,
-    # RootSIFT-style L1_ROOT normalisation, num_threads=-1 = all cores); CPU device.
-    pycolmap.extract_features(db, scene.image_dir, image_names=scene.names, device=pycolmap.Device.cpu)
+    # Defaults but the camera mode: SIMPLE_RADIAL, FeatureExtractionOptions() (SIFT, 8192 features,
+    # RootSIFT-style L1_ROOT normalisation, num_threads=-1 = all cores); CPU device. SINGLE is one camera
+    # per scene (as COLMAP users run one capture); AUTO is COLMAP's default (EXIF/size-based grouping).
+    pycolmap.extract_features(db, scene.image_dir, image_names=scene.names, camera_mode=getattr(pycolmap.CameraMode, camera_mode),
+                              device=pycolmap.Device.cpu)
     times["extract"] = round(time.perf_counter() - t0, 3)
 
     t0 = time.perf_counter()
@@ -115,16 +120,18 @@ def colmap_scene(scene: SceneInput, work: Path, seed: int = 0, num_threads: int 
     return poses, times, note
 
 
-def run_colmap(layout, work: Path, seed: int, num_threads: int) -> tuple[dict[tuple[str, str, str], Pose], list[MethodResult]]:
-    """COLMAP baseline over every scene of ``layout``."""
+def run_colmap(layout, work: Path, seed: int, num_threads: int,
+               method: str = "colmap") -> tuple[dict[tuple[str, str, str], Pose], list[MethodResult]]:
+    """COLMAP baseline (``method``: colmap = one camera per scene, colmap-auto = automatic cameras) over ``layout``."""
     poses: dict[tuple[str, str, str], Pose] = {}
     results = []
     for scene in layout.scenes:
         logger.info("colmap: %s (%d images)", scene.key, len(scene.names))
-        res = MethodResult("colmap", scene.key, images=len(scene.names))
+        res = MethodResult(method, scene.key, images=len(scene.names))
         t0 = time.perf_counter()
         try:
-            scene_poses, res.times, res.note = colmap_scene(scene, work / scene.dataset / scene.scene, seed, num_threads)
+            scene_poses, res.times, res.note = colmap_scene(scene, work / scene.dataset / scene.scene, seed, num_threads,
+                                                            COLMAP_CAMERA_MODES[method])
         except Exception as exc:  # a failed scene must not cost the others their rows
             logger.exception("colmap failed on %s", scene.key)
             scene_poses, res.note = {}, f"error: {type(exc).__name__}: {exc}"
@@ -206,7 +213,7 @@ def markdown_tables(results: list[MethodResult], means: dict[str, dict[str, floa
             m = means[method]
             lines.append(f"| {method} | {_fmt(m.get('imc2023'))} | {_fmt(m.get('imc2024'))} |")
     for title, methods, stages in (("our pipeline", ("ours-sift", "ours-topicfm"), STAGES),
-                                   ("COLMAP", ("colmap",), COLMAP_STAGES)):
+                                   ("COLMAP", ("colmap", "colmap-auto"), COLMAP_STAGES)):
         rows = [r for r in results if r.method in methods and r.times]
         if not rows:
             continue
@@ -289,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
             method_results, configs[method] = run_ours(method, root, layout, args.scenes, submission, work / method,
                                                        args.config, overrides)
         else:
-            poses, method_results = run_colmap(layout, work / method, args.seed, args.num_threads)
+            poses, method_results = run_colmap(layout, work / method, args.seed, args.num_threads, method)
             write_submission(submission, layout.rows, poses)
         means[method] = score(method_results, train, submission)
         results += method_results

@@ -25,10 +25,10 @@ sys.path.insert(0, str(REPO))
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.io.verified_h5 import read_verified  # noqa: E402
 from pipeline.pairs import select_pairs  # noqa: E402
 from pipeline.reconstruct import run  # noqa: E402
 from pipeline.synth import SynthScene, covisible_pairs, make_scene  # noqa: E402
-from pipeline.verification import read_verified  # noqa: E402
 
 OVERLAPS = (0.1, 0.3, 0.5)
 PIPELINE_OVERRIDES = ["matcher.sift.max_keypoints=2000"]
@@ -98,7 +98,8 @@ def pipeline_tables(exhaustive_sizes: list[int], retrieval_sizes: list[int], tmp
         "Wall times swing with the other jobs on the 2 shared cores; CPU time (all threads of the process) is the",
         "steadier measure of work, and the extrapolation uses it.",
         "",
-        "| views | pairs | pairs kept | verified | registered | mAA (IMC2023) | pairs stage (s) | matching (s) | mapping (s) | total wall (s) | total CPU (s) |",
+        "| views | pairs | pairs kept | verified | registered | mAA (IMC2023) | pairs stage (s) | matching (s) | mapping (s) "
+        "| total wall (s) | total CPU (s) |",
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for (strategy, n), r in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[0][0])):

@@ -41,6 +41,10 @@ matcher:
     match_threshold: 0.25                # coarse dual-softmax confidence threshold (the authors' test setting)
     device: auto                         # auto | cpu | cuda
     fp16: true                           # fp16 autocast on CUDA (ignored on CPU)
+    random_init: false                   # with weights: null, random published-width weights (benchmarks only)
+    chunk_size: 1024                     # rows per chunk of the memory-bounded coarse matching (same matches)
+    allow_pickle: false                  # accept checkpoints that also pickle Python objects; unpickling runs
+                                         # code from the file, so only for checkpoints you trust
   sift:
     max_size: 1600          # images are downscaled so the longest side is at most this
     max_keypoints: 8000
@@ -58,14 +62,23 @@ merge:
 
 verification:
   # Fundamental matrix per pair with OpenCV USAC_MAGSAC on the merged keypoints.
-  threshold_px: 1.0       # MAGSAC threshold in pixels of the original image
+  threshold_px: 1.0       # MAGSAC threshold in pixels of the original image (or see scale_threshold)
+  scale_threshold: false  # true: threshold_px is in pixels of the matcher's working resolution (max_size)
   confidence: 0.9999
   max_iters: 10000
   min_inliers: 15         # pairs with fewer inliers are dropped
 
 cameras:
   model: SIMPLE_RADIAL
-  shared: false             # true: one camera for the whole scene
+  # Which images share one camera (intrinsics refined jointly): auto | per_size | per_image.
+  # auto: images with the same EXIF make/model/focal and size share one; images without EXIF share by
+  # size when they come in at most 2 sizes (one capture), else every image has its own (a mixed folder).
+  mode: auto
+  # When the grouped model is doubtful (images left unregistered, more than one model, or a mean
+  # reprojection error above fallback_max_reproj_px), also map with per-image cameras and keep that
+  # model only if it registers more images (or as many with a lower error).
+  fallback_per_image: true
+  fallback_max_reproj_px: 1.5
   focal_prior: 1.2          # without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
 
 mapping:
@@ -73,11 +86,20 @@ mapping:
   min_model_size: 3
   multiple_models: true
   seed: 0
-  num_threads: 2
+  num_threads: 1            # 1: byte-identical reruns (COLMAP's multi-threaded bundle adjustment differs by ~1e-15)
   min_num_matches: 15
   init_min_num_inliers: 50  # mapper's minimum inliers for the initial pair
   abs_pose_min_num_inliers: 20
   ba_refine_principal_point: false
+  attempts: 1               # incremental mappings with seeds seed, seed+1, ...: the best (most registered) is kept
+  relaxed_pass: false       # register leftover images into the best model with the relaxed thresholds below
+  relaxed:                  # (this also merges models that connect to the best one)
+    min_num_matches: 8
+    abs_pose_min_num_inliers: 10
+    abs_pose_min_inlier_ratio: 0.1
+    abs_pose_max_error: 16.0
+    max_reg_trials: 6
+  final_ba: false           # one more global bundle adjustment of the best model
 
 run:
   seed: 0

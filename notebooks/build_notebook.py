@@ -139,7 +139,8 @@ if demo is None:
 else:
     demo_run = run(DATA, WORK / "demo-submission.csv", config, WORK, scenes=[demo.key], stop_after="matches")
     demo_pair, n_matches = draw_scene_pair(demo.image_dir, WORK / demo.dataset / demo.scene, PICTURES / "matches.png")
-    print(f"{demo.key}: matcher {demo_run.matcher}, {demo_run.scenes[0].pairs_matched} pairs matched; drawn {demo_pair} ({n_matches} matches)")
+    print(f"{demo.key}: matcher {demo_run.matcher}, {demo_run.scenes[0].pairs_matched} pairs matched; "
+          f"drawn {demo_pair} ({n_matches} matches)")
     display(Image(filename=str(PICTURES / "matches.png")))
 '''
 
@@ -147,11 +148,12 @@ TOPICS = '''\
 # TopicFM's covisible topics on the same pair: only when TopicFM was actually used (not after a SIFT fallback).
 if demo_run is not None and demo_run.matcher == "topicfm":
     from pipeline.images import read_image
-    from pipeline.reconstruct import MatcherProvider
+    from pipeline.matchers.provider import MatcherProvider
     from pipeline.topicfm.topic_picture import save_topic_picture
 
     image0, image1 = (read_image(demo.image_dir / name) for name in demo_pair)
-    shown = save_topic_picture(image0, image1, MatcherProvider(config).get().match(image0, image1), PICTURES / "topics.png")
+    result = MatcherProvider(config).get().match(image0, image1, with_topics=True)
+    shown = save_topic_picture(image0, image1, result, PICTURES / "topics.png")
     print(f"{demo_pair}: covisible topics {shown}")
     display(Image(filename=str(PICTURES / "topics.png")))
 elif demo_run is not None:

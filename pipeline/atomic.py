@@ -10,6 +10,8 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+import h5py
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
@@ -29,6 +31,10 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
         with open(tmp_path, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if exc.filename is None and exc.errno is not None:  # e.g. a write that hit a full disk: name the file
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -38,6 +44,25 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (UTF-8)."""
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (a full disk raises a plain OSError and leaves nothing behind)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+@contextlib.contextmanager
+def h5_atomic(path: str | os.PathLike) -> Iterator[h5py.File]:
+    """An HDF5 file built in memory, then written to ``path`` atomically.
+
+    HDF5 writes lazily and reports a full disk only while closing objects, where h5py cannot raise
+    (and the library can crash); building the file in memory keeps every disk write in Python.
+    """
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as fh:
+        yield fh
+    write_bytes_atomic(path, buffer.getvalue())
 
 
 def write_csv_atomic(path: str | os.PathLike, header: list[str], rows: Iterable[list]) -> None:

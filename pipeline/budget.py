@@ -74,11 +74,10 @@ class Decision:
 
 def scene_work(n_images: int, pairs_conf: Mapping) -> float:
     """Expected work of a scene: its number of pairs (exhaustive or ``top_k`` per image) plus its images."""
-    strategies = list(pairs_conf.get("strategies") or ["exhaustive"])
-    if "exhaustive" in strategies or n_images < int(pairs_conf.get("exhaustive_below", 0)):
+    if "exhaustive" in pairs_conf["strategies"] or n_images < int(pairs_conf["exhaustive_below"]):
         pairs = n_images * (n_images - 1) / 2
     else:
-        pairs = n_images * int(pairs_conf.get("retrieval", {}).get("top_k", 10))
+        pairs = n_images * int(pairs_conf["retrieval"]["top_k"])
     return float(pairs + n_images)
 
 
@@ -95,31 +94,24 @@ def degrade(config: dict, level: Level) -> tuple[dict, dict[str, tuple[object, o
         node = out
         *parents, last = path.split(".")
         for p in parents:
-            if not isinstance(node.get(p), dict):
-                return
             node = node[p]
-        if last in node and node[last] != value:
+        if node[last] != value:
             changes[path] = (node[last], value)
             node[last] = value
 
     if level.scale >= 1.0 and not level.sift:
         return out, changes
-    matcher = out.get("matcher", {})
     for name in ("topicfm", "sift"):
-        size = matcher.get(name, {}).get("max_size")
+        size = out["matcher"][name]["max_size"]
         if size:
             set_key(f"matcher.{name}.max_size", max(MIN_SIZE[name], _round32(size * level.scale)))
-    kps = matcher.get("sift", {}).get("max_keypoints")
-    if kps:
-        set_key("matcher.sift.max_keypoints", max(MIN_KEYPOINTS, int(kps * level.scale)))
+    set_key("matcher.sift.max_keypoints", max(MIN_KEYPOINTS, int(out["matcher"]["sift"]["max_keypoints"] * level.scale)))
     if level.sift:
         set_key("matcher.name", "sift")
-    pairs = out.get("pairs", {})
-    top_k = pairs.get("retrieval", {}).get("top_k")
-    if top_k:
-        set_key("pairs.retrieval.top_k", max(MIN_TOP_K, int(round(top_k * level.scale))))
+    pairs = out["pairs"]
+    set_key("pairs.retrieval.top_k", max(MIN_TOP_K, int(round(pairs["retrieval"]["top_k"] * level.scale))))
     # Lowering exhaustive_below only matters (and only works) when another pair strategy is configured.
-    if "exhaustive" not in (pairs.get("strategies") or ["exhaustive"]) and pairs.get("exhaustive_below"):
+    if "exhaustive" not in pairs["strategies"] and pairs["exhaustive_below"]:
         set_key("pairs.exhaustive_below", max(2, int(pairs["exhaustive_below"] * level.scale)))
     return out, changes
 
@@ -175,7 +167,7 @@ class TimeBudget:
         """The config for ``scene`` given ``elapsed`` seconds since the run started (see the module docstring)."""
         self._finish_current(elapsed)
         self.images.setdefault(scene.key, len(scene.names))
-        pairs_conf = config.get("pairs", {})
+        pairs_conf = config["pairs"]
         work = scene_work(self.images[scene.key], pairs_conf)
         pending = work + sum(scene_work(n, pairs_conf) for k, n in self.images.items() if k != scene.key and k not in self._done)
         left = self.total_seconds - elapsed

@@ -11,7 +11,7 @@ import logging
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "reconstruct": ("pipeline.reconstruct", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
+    "reconstruct": ("pipeline.reconstruct_cli", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
     "fmatrix": ("pipeline.fmatrix", "IMC2022: one fundamental matrix per test.csv pair"),
     "synth": ("pipeline.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
     "evaluate": ("pipeline.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),

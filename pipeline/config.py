@@ -1,15 +1,18 @@
 """Configuration: YAML files under configs/, dotted-key overrides from the command line, saved copies.
 
-Every stage reads its own section (``pairs``, ``matcher``, ``merge``, ``verification``, ``cameras``,
-``mapping``); ``configs/default.yaml`` documents every key. A config file may name a ``base`` file
+``configs/default.yaml`` is the one source of defaults: it documents every key, and code reads
+defaults from it (``defaults("matcher.sift")``) instead of repeating them. ``SCHEMA`` below is the one
+place that says what each key may hold (type, range, choices); every value is checked against it
+before any work starts, and a key missing from it is unknown. A config file may name a ``base`` file
 (relative to itself) whose values it overrides.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
-import json
+import functools
+import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,12 +20,109 @@ import yaml
 
 from pipeline.atomic import write_text_atomic
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+_CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# From a checkout, configs/; from an installed wheel, the copy packaged as pipeline/configs/.
+CONFIG_DIR = _CHECKOUT_CONFIGS if _CHECKOUT_CONFIGS.is_dir() else Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
+
+MATCHERS = ("topicfm", "sift")
+CAMERA_MODES = ("auto", "per_size", "per_image")
+PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
 
 
 class ConfigError(ValueError):
     """A config file or override that cannot be used; the message names the file or key."""
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What one config key may hold: a type, an optional range or choice list, whether null is allowed."""
+
+    kind: type | tuple[type, ...]
+    low: float | None = None  # inclusive
+    high: float | None = None  # inclusive
+    choices: tuple[str, ...] | None = None
+    nullable: bool = False
+    items: tuple[str, ...] | None = None  # for lists: allowed items
+
+
+def _int(low: float | None = None, high: float | None = None, nullable: bool = False) -> Spec:
+    return Spec(int, low, high, nullable=nullable)
+
+
+def _num(low: float | None = None, high: float | None = None) -> Spec:
+    return Spec(float, low, high)
+
+
+BOOL, PATH = Spec(bool), Spec(str, nullable=True)
+
+SCHEMA: dict[str, Spec] = {
+    "pairs.strategies": Spec(list, items=PAIR_STRATEGIES),
+    "pairs.exhaustive_below": _int(0),
+    "pairs.retrieval.top_k": _int(1),
+    "pairs.retrieval.min_similarity": _num(-1.0, 1.0),
+    "pairs.retrieval.max_extra": _int(0),
+    "pairs.retrieval.min_pairs_per_image": _int(0),
+    "pairs.retrieval.vocabulary_size": _int(1),
+    "pairs.retrieval.max_size": _int(32),
+    "pairs.retrieval.max_keypoints": _int(1),
+    "pairs.retrieval.query_expansion": _int(0),
+    "pairs.prematch.max_size": _int(32),
+    "pairs.prematch.max_keypoints": _int(1),
+    "pairs.prematch.min_inliers": _int(8),
+    "pairs.prematch.threshold_px": _num(1e-6),
+    "pairs.prematch.max_iters": _int(1),
+    "pairs.topics.top_k": _int(1),
+    "matcher.name": Spec(str, choices=MATCHERS),
+    "matcher.topicfm.weights": PATH,
+    "matcher.topicfm.variant": Spec(str, choices=("fast", "plus")),
+    "matcher.topicfm.max_size": _int(16, nullable=True),
+    "matcher.topicfm.match_threshold": _num(0.0, 1.0),
+    "matcher.topicfm.device": Spec(str, choices=("auto", "cpu", "cuda")),
+    "matcher.topicfm.fp16": BOOL,
+    "matcher.topicfm.random_init": BOOL,
+    "matcher.topicfm.chunk_size": _int(1),
+    "matcher.topicfm.allow_pickle": BOOL,
+    "matcher.sift.max_size": _int(32, nullable=True),
+    "matcher.sift.max_keypoints": _int(1),
+    "matcher.sift.root_sift": BOOL,
+    "matcher.sift.ratio": _num(1e-6, 1.0),
+    "matcher.sift.mutual": BOOL,
+    "matcher.sift.contrast_threshold": _num(0.0),
+    "merge.cell_px": _num(1e-6),
+    "verification.threshold_px": _num(1e-6),
+    "verification.scale_threshold": BOOL,
+    "verification.confidence": _num(0.0, 1.0),
+    "verification.max_iters": _int(1),
+    "verification.min_inliers": _int(8),
+    "cameras.model": Spec(str, choices=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")),
+    "cameras.mode": Spec(str, choices=CAMERA_MODES),
+    "cameras.fallback_per_image": BOOL,
+    "cameras.fallback_max_reproj_px": _num(0.0),
+    "cameras.focal_prior": _num(1e-3),
+    "mapping.method": Spec(str, choices=("incremental", "global")),
+    "mapping.min_model_size": _int(2),
+    "mapping.multiple_models": BOOL,
+    "mapping.seed": _int(0),
+    "mapping.num_threads": _int(-1),
+    "mapping.min_num_matches": _int(1),
+    "mapping.init_min_num_inliers": _int(1),
+    "mapping.abs_pose_min_num_inliers": _int(1),
+    "mapping.ba_refine_principal_point": BOOL,
+    "mapping.attempts": _int(1, 20),
+    "mapping.relaxed_pass": BOOL,
+    "mapping.relaxed.min_num_matches": _int(1),
+    "mapping.relaxed.abs_pose_min_num_inliers": _int(3),
+    "mapping.relaxed.abs_pose_min_inlier_ratio": _num(0.0, 1.0),
+    "mapping.relaxed.abs_pose_max_error": _num(0.1),
+    "mapping.relaxed.max_reg_trials": _int(1),
+    "mapping.final_ba": BOOL,
+    "run.seed": _int(0),
+    "run.colmap_log_level": _int(0, 3),
+    "fmatrix.threshold_px": _num(1e-6),
+    "fmatrix.confidence": _num(0.0, 1.0),
+    "fmatrix.max_iters": _int(1),
+}
 
 
 def deep_merge(base: dict, override: dict) -> dict:
@@ -41,11 +141,26 @@ def _read_yaml(path: Path) -> dict:
         data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config file: {exc}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a config file must hold a mapping of sections, got {type(data).__name__}")
     return data
+
+
+@functools.lru_cache(maxsize=1)
+def _default_tree() -> dict:
+    return _read_yaml(DEFAULT_CONFIG)
+
+
+def defaults(section: str | None = None) -> dict:
+    """A copy of the default config, or of one dotted section of it (e.g. ``"matcher.sift"``)."""
+    node: Any = _default_tree()
+    for part in (section.split(".") if section else []):
+        node = node[part]
+    return copy.deepcopy(node)
 
 
 def load_config_file(path: str | Path) -> dict:
@@ -56,13 +171,10 @@ def load_config_file(path: str | Path) -> dict:
     data = _read_yaml(path)
     base_name = data.pop("base", None)
     if base_name is None:
-        if path.name == DEFAULT_CONFIG.name:  # the root of every chain
+        if path.resolve() == DEFAULT_CONFIG.resolve():  # the root of every chain
             return data
-        # From a checkout, configs/default.yaml; from an installed wheel, the default.yaml beside this file.
-        base = load_config_file(DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else path.parent / DEFAULT_CONFIG.name)
-    else:
-        base = load_config_file((path.parent / base_name).resolve())
-    return deep_merge(base, data)
+        return deep_merge(defaults(), data)
+    return deep_merge(load_config_file((path.parent / str(base_name)).resolve()), data)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -92,64 +204,137 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
                 known = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
                 raise ConfigError(f"override {text!r}: no key {part!r} in {where}; known keys: {known}")
             if i == len(parts) - 1:
+                if isinstance(node[part], dict) and not isinstance(value, dict):
+                    raise ConfigError(f"override {text!r}: {'.'.join(parts)} is a section of keys "
+                                      f"({', '.join(sorted(node[part]))}), not a value")
                 node[part] = value
             else:
                 node = node[part]
     return config
 
 
-CHOICES = {
-    ("matcher", "name"): ("topicfm", "sift"),
-    ("matcher", "topicfm", "variant"): ("fast", "plus"),
-    ("mapping", "method"): ("incremental", "global"),
-}
-PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
-
-
-def _unknown_keys(config: dict, reference: dict, where: tuple[str, ...] = ()) -> list[str]:
+def leaf_keys(tree: dict, where: tuple[str, ...] = ()) -> list[str]:
+    """Dotted names of every value (non-section) in a nested config."""
     out = []
-    for key, value in config.items():
-        if key not in reference:
-            out.append(".".join((*where, key)))
-        elif isinstance(value, dict) and isinstance(reference[key], dict):
-            out += _unknown_keys(value, reference[key], (*where, key))
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out += leaf_keys(value, (*where, str(key)))
+        else:
+            out.append(".".join((*where, str(key))))
     return out
 
 
-def validate_config(config: dict, reference: dict, source: str) -> None:
-    """Refuse keys the default config does not have and values outside their documented choices."""
-    unknown = _unknown_keys(config, reference)
+def _sections(tree: dict, where: tuple[str, ...] = ()) -> set[str]:
+    out = set()
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            name = ".".join((*where, str(key)))
+            out |= {name} | _sections(value, (*where, str(key)))
+    return out
+
+
+def _describe(spec: Spec) -> str:
+    if spec.choices:
+        what = f"one of {', '.join(spec.choices)}"
+    elif spec.kind is list:
+        what = f"a list of {', '.join(spec.items or ())}"
+    else:
+        what = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}[spec.kind]  # type: ignore[index]
+        if spec.low is not None and spec.high is not None:
+            what += f" in [{spec.low:g}, {spec.high:g}]"
+        elif spec.low is not None:
+            what += f" >= {spec.low:g}"
+    return what + (" or null" if spec.nullable else "")
+
+
+def check_value(key: str, value: Any, spec: Spec) -> Any:
+    """Return ``value`` (ints accepted where numbers are) if ``spec`` allows it, else raise ConfigError."""
+    ok = True
+    if value is None:
+        ok = spec.nullable
+    elif spec.kind is bool:
+        ok = isinstance(value, bool)
+    elif spec.kind is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif spec.kind is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        value = float(value) if ok else value
+    elif spec.kind is str:
+        ok = isinstance(value, str) and (spec.choices is None or value in spec.choices)
+    elif spec.kind is list:
+        ok = isinstance(value, list) and bool(value) and all(v in (spec.items or ()) for v in value)
+    if ok and value is not None and spec.kind in (int, float):
+        ok = (spec.low is None or value >= spec.low) and (spec.high is None or value <= spec.high)
+    if not ok:
+        raise ConfigError(f"{key}={value!r}: must be {_describe(spec)}")
+    return value
+
+
+def validate_config(config: dict, source: str) -> dict:
+    """Check every key against ``SCHEMA`` (unknown keys, missing keys, types, ranges, choices); return it.
+
+    Numbers given as integers where a float is expected are converted, so the saved config and the
+    cache keys do not depend on how a value was typed.
+    """
+    sections = _sections(defaults())
+    unknown = [k for k in leaf_keys(config) if k not in SCHEMA and k not in sections]
     if unknown:
         raise ConfigError(f"{source}: unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
-    for keys, allowed in CHOICES.items():
+    for key, spec in SCHEMA.items():
         node = config
-        for k in keys:
-            node = node.get(k) if isinstance(node, dict) else None
-        if node is not None and node not in allowed:
-            raise ConfigError(f"{source}: {'.'.join(keys)} must be one of {', '.join(allowed)}, got {node!r}")
-    strategies = config.get("pairs", {}).get("strategies") or []
-    bad = [s for s in (strategies if isinstance(strategies, list) else [strategies]) if s not in PAIR_STRATEGIES]
-    if bad or not isinstance(strategies, list):
-        raise ConfigError(f"{source}: pairs.strategies must be a list of {', '.join(PAIR_STRATEGIES)}, got {strategies!r}")
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                raise ConfigError(f"{source}: section {'.'.join(parents)} is missing or not a mapping of keys")
+        if last not in node:
+            raise ConfigError(f"{source}: key {key} is missing")
+        try:
+            node[last] = check_value(key, node[last], spec)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+    return config
+
+
+def validate_section(section: str, conf: dict) -> dict:
+    """Check one section given from Python (e.g. ``"pairs"``) as ``validate_config`` checks a whole
+    config: unknown and missing keys, types, ranges and choices; return it."""
+    tree: dict = {}
+    node = tree
+    *parents, last = section.split(".")
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[last] = copy.deepcopy(conf)
+    prefix = section + "."
+    sections = _sections(defaults())
+    unknown = [k for k in leaf_keys(tree) if k not in SCHEMA and k not in sections]
+    if unknown:
+        raise ConfigError(f"unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
+    for key, spec in SCHEMA.items():
+        if not key.startswith(prefix):
+            continue
+        sub = key[len(prefix):].split(".")
+        value = conf
+        for part in sub:
+            if not isinstance(value, dict) or part not in value:
+                raise ConfigError(f"key {key} is missing")
+            value = value[part]
+        check_value(key, value, spec)
+    return conf
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
-    """Load a config file (default: configs/default.yaml), apply command-line overrides, validate."""
+    """Load a config file (default: configs/default.yaml), apply command-line overrides, validate it all."""
     path = Path(path) if path else DEFAULT_CONFIG
-    config = load_config_file(path)
-    root = DEFAULT_CONFIG if DEFAULT_CONFIG.exists() else path.parent / DEFAULT_CONFIG.name
-    validate_config(config, _read_yaml(root), str(path))
-    config = apply_overrides(config, overrides or [])
-    validate_config(config, _read_yaml(root), "command-line override")
-    return config
+    config = validate_config(load_config_file(path), str(path))
+    if not overrides:
+        return config
+    return validate_config(apply_overrides(config, overrides), "command-line override")
 
 
 def save_config(config: dict, path: str | Path) -> None:
     """Write the resolved config as YAML, atomically."""
-    write_text_atomic(path, yaml.safe_dump(config, sort_keys=False))
+    def plain(node: Any) -> Any:
+        return {k: plain(v) for k, v in node.items()} if isinstance(node, dict) else node
 
-
-def config_hash(*parts: Any) -> str:
-    """A short stable hash of JSON-serialisable values (used to key cached stage outputs)."""
-    blob = json.dumps(parts, sort_keys=True, default=str).encode()
-    return hashlib.sha1(blob).hexdigest()[:10]
+    write_text_atomic(path, yaml.safe_dump(plain(config), sort_keys=False))

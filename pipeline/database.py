@@ -2,41 +2,27 @@
 
 COLMAP puts the pixel origin at the top-left corner of the image (the first pixel centre is at
 (0.5, 0.5)), while our keypoints have pixel centres at integers: keypoints get +0.5 and each F is
-transformed to match (F' = T^-T F T^-1, T = translation by 0.5). Geometries are written as
+transformed to match (:func:`pipeline.geometry.shift_fundamental`). Geometries are written as
 UNCALIBRATED with F: pycolmap 4.2 skips UNDEFINED ones when it loads the database.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from pipeline.atomic import atomic_path
-from pipeline.pairs import Pair
+from pipeline.cameras import CameraPrior
+from pipeline.geometry import shift_fundamental
+from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
+from pipeline.io.pairs_file import Pair
+from pipeline.io.verified_h5 import Verified, read_verified
 
 logger = logging.getLogger(__name__)
-
-_SHIFT = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-
-
-@dataclass(frozen=True)
-class CameraPrior:
-    """Size and prior focal length (pixels) of one image; ``from_exif`` says where the focal came from."""
-
-    width: int
-    height: int
-    focal: float
-    from_exif: bool
-
-
-def shift_fundamental(F: np.ndarray) -> np.ndarray:
-    """Express F (pixel centres at integers) in COLMAP's corner-origin coordinates."""
-    inv = np.linalg.inv(_SHIFT)
-    return inv.T @ F @ inv
 
 
 def make_camera(model: str, prior: CameraPrior) -> pycolmap.Camera:
@@ -51,38 +37,62 @@ def write_database(
     priors: dict[str, CameraPrior],
     keypoints: dict[str, np.ndarray],
     raw_matches: dict[Pair, np.ndarray],
-    verified: dict[Pair, tuple[np.ndarray, np.ndarray]],
+    verified: Verified,
+    groups: dict[str, int],
     camera_model: str = "SIMPLE_RADIAL",
-    shared_camera: bool = False,
 ) -> dict[str, int]:
-    """Create ``database.db`` (atomically) for the images of ``priors``; return image and pair counts.
+    """Create ``database.db`` (atomically) for the images of ``priors``; return image, pair and camera counts.
 
-    ``shared_camera`` gives all images of the same size one camera (intrinsics refined jointly).
+    ``groups`` gives each image its camera index (images of one index share one camera, whose prior
+    is that of the group's first image by name; see :func:`pipeline.cameras.camera_groups`).
     """
     names = sorted(priors)
     with atomic_path(path, suffix=".db") as tmp:
         tmp.unlink()  # pycolmap creates the file itself
-        with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
-            ids: dict[str, int] = {}
-            shared_ids: dict[tuple[int, int], int] = {}  # one shared camera per image size
-            for name in names:
-                size = (priors[name].width, priors[name].height)
-                if shared_camera and size in shared_ids:
-                    cam_id = shared_ids[size]
-                else:
-                    cam_id = shared_ids[size] = db.write_camera(make_camera(camera_model, priors[name]))
-                ids[name] = db.write_image(pycolmap.Image(name=name, camera_id=cam_id))
-                kp = keypoints.get(name, np.zeros((0, 2), np.float32)).astype(np.float32) + 0.5
-                db.write_keypoints(ids[name], kp)
-            for (a, b), m in raw_matches.items():
-                if a in ids and b in ids and len(m):
-                    db.write_matches(ids[a], ids[b], m.astype(np.uint32))
-            for (a, b), (F, inliers) in verified.items():
-                if a not in ids or b not in ids:
-                    continue
-                tvg = pycolmap.TwoViewGeometry()
-                tvg.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
-                tvg.F = shift_fundamental(F)
-                tvg.inlier_matches = inliers.astype(np.uint32)
-                db.write_two_view_geometry(ids[a], ids[b], tvg)
-    return {"images": len(names), "verified_pairs": len(verified)}
+        try:
+            camera_count = _fill(tmp, names, groups, priors, keypoints, raw_matches, verified, camera_model)
+        finally:
+            sidecars = [tmp.with_name(tmp.name + s) for s in ("-wal", "-shm")]
+            unfinished = sidecars[0].exists()  # SQLite could not fold its log back (a full disk)
+            for extra in sidecars:
+                extra.unlink(missing_ok=True)
+        if unfinished:
+            raise OSError(errno.ENOSPC, "the SQLite log could not be written back (is the disk full?)", str(path))
+    return {"images": len(names), "verified_pairs": len(verified), "cameras": camera_count}
+
+
+def _fill(tmp: Path, names: list[str], groups: dict[str, int], priors: dict[str, CameraPrior],
+          keypoints: dict[str, np.ndarray], raw_matches: dict[Pair, np.ndarray], verified: Verified,
+          camera_model: str) -> int:
+    """Write cameras, images, keypoints, matches and two-view geometries into a new database; return the camera count."""
+    with pycolmap.Database.open(str(tmp)) as db, pycolmap.DatabaseTransaction(db):
+        ids: dict[str, int] = {}
+        camera_ids: dict[int, int] = {}
+        for name in names:
+            group = groups[name]
+            if group not in camera_ids:
+                camera_ids[group] = db.write_camera(make_camera(camera_model, priors[name]))
+            ids[name] = db.write_image(pycolmap.Image(name=name, camera_id=camera_ids[group]))
+            kp = keypoints.get(name, np.zeros((0, 2), np.float32)).astype(np.float32) + 0.5
+            db.write_keypoints(ids[name], kp)
+        for (a, b), m in raw_matches.items():
+            if a in ids and b in ids and len(m):
+                db.write_matches(ids[a], ids[b], m.astype(np.uint32))
+        for (a, b), (F, inliers) in verified.items():
+            if a not in ids or b not in ids:
+                continue
+            tvg = pycolmap.TwoViewGeometry()
+            tvg.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            tvg.F = shift_fundamental(F)
+            tvg.inlier_matches = inliers.astype(np.uint32)
+            db.write_two_view_geometry(ids[a], ids[b], tvg)
+    return len(camera_ids)
+
+
+def run(conf: dict, priors: dict[str, CameraPrior], groups: dict[str, int], keypoints_path: Path, verified_path: Path,
+        pairs: list[Pair], out: Path) -> dict[str, int]:
+    """Stage 5 as a step of the pipeline (``conf``: the ``cameras`` section): write ``out`` from the
+    merged keypoints and the verified pairs, with the cameras of ``groups``."""
+    raw = read_merged_matches(keypoints_path, pairs)
+    return write_database(out, priors, read_keypoints(keypoints_path), raw, read_verified(verified_path), groups,
+                          conf["model"])

@@ -16,12 +16,14 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import match_pairs
 from pipeline.atomic import write_csv_atomic
-from pipeline.config import ConfigError, config_hash, load_config
+from pipeline.config import ConfigError, load_config
+from pipeline.geometry import estimate_fundamental
 from pipeline.images import IMAGE_EXTENSIONS
-from pipeline.match_pairs import match_pairs, read_all_matches
-from pipeline.reconstruct import MatcherProvider, seed_everything
-from pipeline.verification import estimate_fundamental
+from pipeline.io.matches_h5 import read_matches
+from pipeline.matchers.provider import MatcherProvider
+from pipeline.runtime import seed_everything
 
 logger = logging.getLogger(__name__)
 
@@ -81,12 +83,13 @@ def run(data: Path, out: Path, config: dict, work: Path) -> dict[str, int]:
         folder = data / "test_images" / batch
         named = [(r["sample_id"], _image_name(folder, r["image_1_id"]), _image_name(folder, r["image_2_id"])) for r in by_batch[batch]]
         pairs = sorted({(a, b) for _, a, b in named})
-        path = work / batch / f"matches-{matcher.name}-{config_hash(matcher.signature())}.h5"
-        match_pairs(matcher, folder, pairs, path)
-        matches = read_all_matches(path, pairs)
+        path = work / batch / match_pairs.output_name(matcher)
+        match_pairs.run(matcher, folder, pairs, path)
+        matches = read_matches(path, pairs)
         for sample_id, a, b in named:
             m = matches[(a, b)]
-            F, _ = estimate_fundamental(m["keypoints0"], m["keypoints1"], conf["threshold_px"], conf["confidence"], conf["max_iters"], int(config["run"]["seed"]))
+            F, _ = estimate_fundamental(m["keypoints0"], m["keypoints1"], conf["threshold_px"], conf["confidence"],
+                                        conf["max_iters"], int(config["run"]["seed"]))
             results[sample_id] = F if F is not None else np.zeros((3, 3))
     write_csv_atomic(out, ["sample_id", "fundamental_matrix"],
                      ([row["sample_id"], format_fmatrix(results[row["sample_id"]])] for row in rows))

@@ -1,12 +1,19 @@
-"""Reading images with clear errors, and the camera prior (EXIF focal length) for each one."""
+"""Reading images with clear errors, their EXIF focal length, and the survey of a scene's images
+(content identity and size of each, ``images.json``)."""
 
 from __future__ import annotations
 
+import json
 import logging
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image as PILImage
+
+from pipeline.atomic import write_text_atomic
+from pipeline.cache import file_sha1
 
 logger = logging.getLogger(__name__)
 
@@ -63,18 +70,35 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"expected an HxW or HxWx3 image, got shape {image.shape}")
 
 
-def exif_focal_pixels(path: str | Path, width: int, height: int) -> float | None:
-    """Focal length in pixels from EXIF (35 mm equivalent, or focal length plus sensor size), else None."""
+@dataclass(frozen=True)
+class Exif:
+    """What the pipeline reads from an image's EXIF: focal length in pixels, camera make/model, orientation."""
+
+    focal_px: float | None = None
+    make: str = ""
+    model: str = ""
+    orientation: int = 1  # 1: pixels as stored; 2-8: a viewer would flip or rotate them
+
+
+def read_exif(path: str | Path, width: int, height: int) -> Exif:
+    """Focal length in pixels (35 mm equivalent, or focal length plus sensor size), make, model and
+    orientation from EXIF; an image without (readable) EXIF gives ``Exif()``."""
     try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - pillow is a requirement
-        return None
-    try:
-        with Image.open(path) as im:
+        with PILImage.open(path) as im:
             exif = im.getexif()
             sub = exif.get_ifd(0x8769) if exif else {}
+            base = dict(exif) if exif else {}
     except Exception:  # unreadable EXIF is not an error: we fall back to the prior
-        return None
+        return Exif()
+    make, model = (str(base.get(t) or "").strip("\x00 ").strip() for t in (0x010F, 0x0110))
+    try:
+        orientation = int(base.get(0x0112) or 1)
+    except (TypeError, ValueError):
+        orientation = 1
+    return Exif(_focal_pixels(sub, width, height), make, model, orientation)
+
+
+def _focal_pixels(sub: dict, width: int, height: int) -> float | None:
     if not sub:
         return None
     longest = float(max(width, height))
@@ -89,3 +113,76 @@ def exif_focal_pixels(path: str | Path, width: int, height: int) -> float | None
         exif_w = float(sub.get(0xA002) or width)  # PixelXDimension: resolution the sensor size refers to
         return float(focal_mm) * px_per_mm * width / exif_w
     return None
+
+
+def exif_focal_pixels(path: str | Path, width: int, height: int) -> float | None:
+    """Focal length in pixels from EXIF, else None (see ``read_exif``)."""
+    return read_exif(path, width, height).focal_px
+
+
+MIN_SIDE = 16  # smaller images cannot be matched (the matchers' coarse grids are 8-16 px cells)
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """What the pipeline knows of one image file: its content identity, size and EXIF focal (pixels)."""
+
+    sha1: str
+    width: int
+    height: int
+    exif_focal: float | None
+    make: str = ""
+    model: str = ""
+    orientation: int = 1
+
+    @property
+    def identity(self) -> str:
+        """The image's identity in cache keys: a hash of its bytes."""
+        return self.sha1
+
+
+def survey_images(image_dir: Path, names: list[str], known: dict[str, ImageInfo]) -> tuple[dict[str, ImageInfo], list[str]]:
+    """Hash, decode (to validate) and measure every image; return infos of the usable ones and problems.
+
+    An image whose bytes hash to the same value as in ``known`` (a previous survey) is not decoded again.
+    """
+    infos: dict[str, ImageInfo] = {}
+    problems: list[str] = []
+    for name in names:
+        path = Path(image_dir) / name
+        try:
+            digest = file_sha1(path)
+        except OSError as exc:
+            problems.append(f"{path}: cannot read image file: {exc.strerror or exc}")
+            continue
+        info = known.get(name)
+        if info is None or info.sha1 != digest:
+            try:
+                w, h = image_size(path)
+            except ImageError as exc:
+                problems.append(str(exc))
+                continue
+            exif = read_exif(path, w, h)
+            info = ImageInfo(digest, w, h, exif.focal_px, exif.make, exif.model, exif.orientation)
+        if min(info.width, info.height) < MIN_SIDE:
+            problems.append(f"{path}: image is {info.width}x{info.height}, below the minimum side of {MIN_SIDE} px; skipped")
+            continue
+        if info.orientation != 1:
+            logger.warning("%s: EXIF orientation %d ignored: pixels are used as stored (as COLMAP and the IMC "
+                           "ground truth use them)", path, info.orientation)
+        infos[name] = info
+    return infos, problems
+
+
+def read_survey(path: Path) -> dict[str, ImageInfo]:
+    """A previous survey (``images.json``), or nothing when it is absent or unreadable."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        return {name: ImageInfo(**info) for name, info in data.items()}
+    except (OSError, ValueError, TypeError):
+        return {}
+
+
+def write_survey(path: Path, infos: dict[str, ImageInfo]) -> None:
+    """Write ``images.json`` atomically."""
+    write_text_atomic(path, json.dumps({n: asdict(i) for n, i in sorted(infos.items())}, indent=1, sort_keys=True))

@@ -6,8 +6,7 @@ one keypoint, placed at the best-scored position that fell in it. Each pair's ma
 index pairs into those keypoint sets, kept one-to-one (best score first). Detector-based matchers
 (SIFT) keep their own keypoints: only identical positions are merged (``cell_px=None``).
 
-``keypoints.h5``: ``/keypoints/<name>`` float32 (N, 2) and ``/scores/<name>`` float32 (N,) per image;
-``/matches/<name0>/<name1>`` uint32 (M, 2) keypoint indices and ``/match_scores/<name0>/<name1>``.
+Output: ``keypoints.h5`` (format: :mod:`pipeline.io.keypoints_h5`).
 """
 
 from __future__ import annotations
@@ -16,13 +15,11 @@ import logging
 from collections import defaultdict
 from pathlib import Path
 
-import h5py
 import numpy as np
-from tqdm import tqdm
 
-from pipeline.atomic import atomic_path
-from pipeline.match_pairs import read_all_matches
-from pipeline.pairs import Pair
+from pipeline.io.keypoints_h5 import write_keypoints_file
+from pipeline.io.matches_h5 import read_matches
+from pipeline.io.pairs_file import Pair
 
 logger = logging.getLogger(__name__)
 
@@ -57,15 +54,15 @@ def one_to_one(i0: np.ndarray, i1: np.ndarray, score: np.ndarray) -> np.ndarray:
     return np.sort(cand[np.sort(u1)])
 
 
-def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px: float | None) -> dict[str, int]:
-    """Build ``keypoints.h5`` from ``matches.h5``; return the number of keypoints and kept matches.
+def run(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path) -> dict[str, int]:
+    """Build ``keypoints.h5`` at ``out`` from ``matches.h5``; return the number of keypoints and kept matches.
 
     ``cell_px=None`` merges only identical positions (for detector-based matchers such as SIFT,
     whose keypoints are already shared across pairs).
     """
     per_image_xy: dict[str, list[np.ndarray]] = defaultdict(list)
     per_image_score: dict[str, list[np.ndarray]] = defaultdict(list)
-    raw = read_all_matches(matches_path, pairs)
+    raw = read_matches(matches_path, pairs)
     for a, b in pairs:
         m = raw[(a, b)]
         per_image_xy[a].append(m["keypoints0"])
@@ -82,38 +79,18 @@ def merge_matches(matches_path: Path, pairs: list[Pair], out_path: Path, cell_px
         cells[name], kp, s = merge_image_keypoints(xy, sc, cell_px)
         keypoints[name], scores[name] = kp.astype(np.float32), s.astype(np.float32)
 
-    n_matches = 0
-    with atomic_path(out_path, suffix=".h5") as tmp, h5py.File(tmp, "w") as fh:
-        fh.attrs["cell_px"] = "exact" if cell_px is None else cell_px
-        for name in sorted(keypoints):
-            fh.create_dataset(f"keypoints/{name}", data=keypoints[name])
-            fh.create_dataset(f"scores/{name}", data=scores[name])
-        for a, b in tqdm(pairs, desc="merge", unit="pair", leave=False):
-            m = raw[(a, b)]
-            if len(m["confidence"]) == 0:
-                idx = np.zeros((0, 2), np.uint32)
-                sc = np.zeros(0, np.float32)
-            else:
-                i0 = np.searchsorted(cells[a], _cells(m["keypoints0"], cell_px))
-                i1 = np.searchsorted(cells[b], _cells(m["keypoints1"], cell_px))
-                keep = one_to_one(i0, i1, m["confidence"])
-                idx = np.stack([i0[keep], i1[keep]], axis=1).astype(np.uint32)
-                sc = m["confidence"][keep].astype(np.float32)
-            fh.create_dataset(f"matches/{a}/{b}", data=idx)
-            fh.create_dataset(f"match_scores/{a}/{b}", data=sc)
-            n_matches += len(idx)
-    return {"keypoints": int(sum(len(k) for k in keypoints.values())), "matches": n_matches}
-
-
-def read_keypoints(path: Path) -> dict[str, np.ndarray]:
-    """All merged keypoints, by image name."""
-    with h5py.File(path, "r") as fh:
-        if "keypoints" not in fh:
-            return {}
-        return {name: fh["keypoints"][name][()] for name in fh["keypoints"]}
-
-
-def read_all_merged_matches(path: Path, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
-    """Merged matches (uint32 (M, 2) keypoint indices) of the ``pairs`` present in ``keypoints.h5``."""
-    with h5py.File(path, "r") as fh:
-        return {(a, b): fh[f"matches/{a}/{b}"][()] for a, b in pairs if f"matches/{a}/{b}" in fh}
+    matches: dict[Pair, np.ndarray] = {}
+    match_scores: dict[Pair, np.ndarray] = {}
+    for a, b in pairs:
+        m = raw[(a, b)]
+        if len(m["confidence"]) == 0:
+            idx, sc = np.zeros((0, 2), np.uint32), np.zeros(0, np.float32)
+        else:
+            i0 = np.searchsorted(cells[a], _cells(m["keypoints0"], cell_px))
+            i1 = np.searchsorted(cells[b], _cells(m["keypoints1"], cell_px))
+            keep = one_to_one(i0, i1, m["confidence"])
+            idx = np.stack([i0[keep], i1[keep]], axis=1).astype(np.uint32)
+            sc = m["confidence"][keep].astype(np.float32)
+        matches[(a, b)], match_scores[(a, b)] = idx, sc
+    write_keypoints_file(out, cell_px, keypoints, scores, matches, match_scores)
+    return {"keypoints": int(sum(len(k) for k in keypoints.values())), "matches": int(sum(len(m) for m in matches.values()))}

@@ -68,7 +68,9 @@ class DataLayout:
         """A one-line description for the log."""
         where = f"{self.root}/{self.split}" if self.split else str(self.root)
         src = f", rows from {self.sample_submission.name}" if self.sample_submission else ""
-        return f"{self.kind} layout in {where}: {len(self.scenes)} scene(s), {len(self.rows)} image(s){src}"
+        images = len({(r.dataset, r.scene, r.name) for r in self.rows})
+        rows = f" in {len(self.rows)} rows" if len(self.rows) != images else ""
+        return f"{self.kind} layout in {where}: {len(self.scenes)} scene(s), {images} image(s){rows}{src}"
 
 
 def _has_images(folder: Path) -> bool:
@@ -123,6 +125,16 @@ def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
         raise LayoutError(f"{path}: malformed sample submission: {exc}") from None
     if not rows:
         raise LayoutError(f"{path}: sample submission has a header but no rows")
+    first_line: dict[tuple[str, str, str], int] = {}
+    repeats = []
+    for lineno, row in enumerate(rows, start=2):
+        if row in first_line:
+            repeats.append((lineno, first_line[row], row[0]))
+        first_line.setdefault(row, lineno)
+    if repeats:
+        line, original, image = repeats[0]
+        logger.warning("%s: %d duplicate row(s) (first: line %d repeats line %d, %s); each is written as given, "
+                       "the image is reconstructed once", path, len(repeats), line, original, image)
     return rows
 
 

@@ -14,24 +14,11 @@ import pycolmap
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
-    "method": "incremental",
-    "min_model_size": 3,
-    "multiple_models": True,
-    "seed": 0,
-    "num_threads": 2,
-    "min_num_matches": 15,
-    "init_min_num_inliers": 50,
-    "abs_pose_min_num_inliers": 20,
-    "ba_refine_principal_point": False,
-}
-
-
-def _incremental_options(conf: dict) -> pycolmap.IncrementalPipelineOptions:
+def _incremental_options(conf: dict, seed: int, relaxed: bool = False) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions(
         min_model_size=int(conf["min_model_size"]),
         multiple_models=bool(conf["multiple_models"]),
-        random_seed=int(conf["seed"]),
+        random_seed=seed,
         num_threads=int(conf["num_threads"]),
         min_num_matches=int(conf["min_num_matches"]),
         ba_refine_principal_point=bool(conf["ba_refine_principal_point"]),
@@ -39,8 +26,15 @@ def _incremental_options(conf: dict) -> pycolmap.IncrementalPipelineOptions:
     )
     opts.mapper.init_min_num_inliers = int(conf["init_min_num_inliers"])
     opts.mapper.abs_pose_min_num_inliers = int(conf["abs_pose_min_num_inliers"])
-    opts.mapper.random_seed = int(conf["seed"])
+    opts.mapper.random_seed = seed
     opts.mapper.num_threads = int(conf["num_threads"])
+    if relaxed:
+        r = conf["relaxed"]
+        opts.min_num_matches = int(r["min_num_matches"])
+        opts.mapper.abs_pose_min_num_inliers = int(r["abs_pose_min_num_inliers"])
+        opts.mapper.abs_pose_min_inlier_ratio = float(r["abs_pose_min_inlier_ratio"])
+        opts.mapper.abs_pose_max_error = float(r["abs_pose_max_error"])
+        opts.mapper.max_reg_trials = int(r["max_reg_trials"])
     return opts
 
 
@@ -54,29 +48,109 @@ def _global_options(conf: dict) -> pycolmap.GlobalPipelineOptions:
     )
 
 
-def run_mapping(database: Path, image_dir: Path, out_dir: Path, conf: dict) -> dict[int, pycolmap.Reconstruction]:
-    """Map ``database`` into ``out_dir/<k>/`` (replacing it atomically); return the models by index."""
-    conf = {**default_conf, **conf}
+Models = dict[int, pycolmap.Reconstruction]
+
+
+def model_score(models: Models) -> tuple[int, float]:
+    """How good a set of models is: (images registered in the best model, minus its mean reprojection error)."""
+    k = best_model(models)
+    if k is None:
+        return (0, 0.0)
+    return (models[k].num_reg_images(), -float(models[k].compute_mean_reprojection_error()))
+
+
+def _attempts(conf: dict, database: Path, image_dir: Path, work: Path) -> Models:
+    """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
+    best: Models = {}
+    for k in range(int(conf["attempts"])):
+        out = work / f"attempt-{k}"
+        out.mkdir()
+        models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
+                                                   _incremental_options(conf, int(conf["seed"]) + k)))
+        if k == 0 or model_score(models) > model_score(best):
+            if k:
+                logger.info("mapping attempt %d (seed %d) is better: %s vs %s", k, int(conf["seed"]) + k,
+                            model_score(models), model_score(best))
+            best = models
+    return best
+
+
+def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, models: Models) -> Models:
+    """Register leftover images into the best model with relaxed pose thresholds, continuing from it.
+
+    Images of the other models that connect to it are registered too (the models are merged); a model
+    left with no image outside the best one is dropped.
+    """
+    k = best_model(models)
+    if k is None:
+        return models
+    with pycolmap.Database.open(str(database)) as db:
+        total = db.num_images()
+    if models[k].num_reg_images() >= total:
+        return models
+    start, out = work / "relaxed-input", work / "relaxed"
+    start.mkdir()
+    out.mkdir()
+    models[k].write(str(start))
+    grown = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
+                                              _incremental_options(conf, int(conf["seed"]), relaxed=True),
+                                              input_path=str(start)))
+    g = best_model(grown)
+    if g is None or grown[g].num_reg_images() <= models[k].num_reg_images():
+        return models
+    merged = {n for n in _names(grown[g])}
+    before = models[k].num_reg_images()
+    kept = {i: m for i, m in models.items() if i != k and not _names(m) <= merged}
+    logger.info("relaxed pass: best model %d -> %d images (%d other model(s) merged into it)", before,
+                grown[g].num_reg_images(), len(models) - 1 - len(kept))
+    return {0: grown[g], **{i + 1: m for i, m in enumerate(kept.values())}}
+
+
+def _names(rec: pycolmap.Reconstruction) -> set[str]:
+    return {im.name for _, im in rec.images.items() if im.has_pose}
+
+
+def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
+    """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section), replacing it
+    atomically; return the models by index (0 = the most registered images).
+
+    Incremental mapping runs ``attempts`` times (different seeds) and keeps the best; then, with
+    ``relaxed_pass``, leftover images are registered into the best model with relaxed thresholds
+    (merging the models they belong to); ``final_ba`` adds one more global bundle adjustment.
+    """
     partial = out_dir.with_name(out_dir.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
+    scratch = partial / "scratch"
+    scratch.mkdir()
     if conf["method"] == "incremental":
-        models = pycolmap.incremental_mapping(str(database), str(image_dir), str(partial), _incremental_options(conf))
+        models = _attempts(conf, database, image_dir, scratch)
+        if conf["relaxed_pass"]:
+            models = _relaxed_pass(conf, database, image_dir, scratch, models)
     elif conf["method"] == "global":
-        models = pycolmap.global_mapping(str(database), str(image_dir), str(partial), _global_options(conf))
+        models = dict(pycolmap.global_mapping(str(database), str(image_dir), str(scratch), _global_options(conf)))
     else:
         raise ValueError(f"mapping.method must be 'incremental' or 'global', got {conf['method']!r}")
+    if conf["final_ba"] and models:
+        best = models[best_model(models)]
+        pycolmap.bundle_adjustment(best, pycolmap.BundleAdjustmentOptions())
+    models = _ordered(models)
+    shutil.rmtree(scratch)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.
-    for k in list(partial.iterdir()):
-        shutil.rmtree(k) if k.is_dir() else k.unlink()
-    for k, rec in sorted(models.items()):
+    for k, rec in models.items():
         (partial / str(k)).mkdir()
         rec.write(str(partial / str(k)))
     if out_dir.exists():
         shutil.rmtree(out_dir)
     partial.rename(out_dir)
-    return dict(models)
+    return models
+
+
+def _ordered(models: Models) -> Models:
+    """Models renumbered 0, 1, ... by registered images (most first; ties keep their order)."""
+    order = sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
+    return {i: models[k] for i, k in enumerate(order)}
 
 
 def load_models(out_dir: Path) -> dict[int, pycolmap.Reconstruction]:

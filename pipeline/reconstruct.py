@@ -1,116 +1,211 @@
 """The reconstruction pipeline, scene by scene: IMC data or a folder of images in, COLMAP models and
 an IMC submission out.
 
-Per scene, in ``WORK/<dataset>/<scene>/``: ``images.json`` -> ``pairs.txt`` -> ``matches-<matcher>-<hash>.h5``
--> ``keypoints.h5`` -> ``verified.h5`` -> ``database.db`` -> ``sparse/<k>/``, each skipped when it is
-already complete for the same settings. The submission is rewritten (atomically) after every scene,
-so an interrupted run always leaves a valid file with every expected row.
+Per scene, in ``WORK/<dataset>/<scene>/``, the stages of ``STAGE_TABLE`` run in order, each one
+function with one output, reused when its sidecar key matches (:mod:`pipeline.cache`)::
+
+    images.json -> pairs.txt -> matches-<matcher>-<hash>.h5 -> keypoints.h5 -> verified.h5
+                -> database.db -> sparse/<k>/
+
+``stages.json`` records the files this run used. The submission is rewritten (atomically) after
+every scene, so an interrupted run always leaves a valid file with every expected row.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import functools
 import json
 import logging
-import random
+import shutil
 import time
 import traceback
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from collections.abc import Callable, Iterator
 
-import numpy as np
-
-from pipeline import stages
+from pipeline import database, keypoints, mapping, match_pairs, pairs, verification
 from pipeline.atomic import write_text_atomic
-from pipeline.config import ConfigError, config_hash, load_config, save_config
-from pipeline.database import CameraPrior, write_database
-from pipeline.images import ImageError, exif_focal_pixels, image_size
-from pipeline.keypoints import merge_matches, read_all_merged_matches, read_keypoints
-from pipeline.layout import DataLayout, LayoutError, SceneInput, detect_layout
-from pipeline.mapping import best_model, load_models, poses_by_name, run_mapping
-from pipeline.match_pairs import match_pairs
-from pipeline.matchers import load_matcher
-from pipeline.matchers.base import Matcher
-from pipeline.pairs import pairs_signature, read_pairs, select_pairs, write_pairs
-from pipeline.submission import Pose, write_submission
-from pipeline.verification import read_verified, verify_pairs
+from pipeline.cache import done_info, run_stage, stage_key
+from pipeline.cameras import CameraPrior, camera_groups, camera_priors
+from pipeline.config import save_config
+from pipeline.failures import Interrupted, fatal_io_error
+from pipeline.geometry import Pose
+from pipeline.images import ImageInfo, read_survey, survey_images, write_survey
+from pipeline.io.pairs_file import Pair, read_pairs
+from pipeline.io.verified_h5 import read_verified
+from pipeline.layout import DataLayout, SceneInput, detect_layout
+from pipeline.matchers.base import FeatureMatcher, Matcher
+from pipeline.matchers.provider import MatcherProvider
+from pipeline.runtime import seed_everything, set_colmap_log_level
+from pipeline.submission import read_previous_submission, write_submission
+from pipeline.summary import STAGES, RunSummary, SceneResult
 
 logger = logging.getLogger(__name__)
 
-STAGES = ("images", "pairs", "matches", "keypoints", "verification", "database", "mapping")
+__all__ = ["STAGES", "STAGE_TABLE", "RunSummary", "SceneResult", "reconstruct_scene", "run"]
 
 
 @dataclass
-class SceneResult:
-    """What happened to one scene: counts, per-stage time and status, registered poses, problems."""
+class SceneRun:
+    """What one scene's stages share: its inputs and config, and what earlier stages produced."""
 
-    key: str
-    images: int = 0
-    valid_images: int = 0
-    pairs: int = 0
-    pairs_matched: int = 0
-    pairs_verified: int = 0
-    registered: int = 0
-    models: int = 0
-    best_model: int | None = None
-    model_dir: str | None = None  # the COLMAP model of the result: WORK/<dataset>/<scene>/sparse/<best>
-    times: dict[str, float] = field(default_factory=dict)
-    status: dict[str, str] = field(default_factory=dict)
-    problems: list[str] = field(default_factory=list)
-    error: str | None = None
-    poses: dict[str, Pose] = field(default_factory=dict, repr=False)
-
-    def to_json(self) -> dict:
-        """A JSON-serialisable summary (without the poses)."""
-        d = asdict(self)
-        d.pop("poses")
-        return d
-
-
-class MatcherProvider:
-    """Builds the configured matcher on first use (and again only when the matcher settings change),
-    falling back to SIFT with one loud warning when TopicFM weights are missing."""
-
-    def __init__(self, config: dict) -> None:
-        self.config = config
-        self._matcher: Matcher | None = None
-        self._key: str | None = None
-        self.fallback: str | None = None
+    scene: SceneInput
+    work: Path
+    config: dict
+    matchers: MatcherProvider
+    infos: dict[str, ImageInfo] = field(default_factory=dict)
+    priors: dict[str, CameraPrior] = field(default_factory=dict)
+    groups: dict[str, int] = field(default_factory=dict)  # camera index of each image
+    pairs: list[Pair] = field(default_factory=list)
+    keys: dict[str, str] = field(default_factory=dict)
+    paths: dict[str, Path] = field(default_factory=dict)
 
     @property
-    def name(self) -> str:
-        """Name of the matcher in use (the configured one before the first ``get``)."""
-        return self._matcher.name if self._matcher is not None else self.config["matcher"]["name"]
+    def names(self) -> list[str]:
+        """The scene's usable images, sorted."""
+        return sorted(self.infos)
 
-    def get(self, config: dict | None = None) -> Matcher:
-        """The matcher for ``config`` (default: the run's config)."""
-        conf = (config or self.config)["matcher"]
-        key = config_hash(conf["name"], conf.get(conf["name"]), conf["sift"])  # only what the matcher reads
-        if self._matcher is None or key != self._key:
-            self._matcher, self._key = self._build(conf), key
-        return self._matcher
+    @property
+    def matcher(self) -> Matcher:
+        """The matcher for this scene's config (built once per run)."""
+        return self.matchers.get(self.config)
 
-    def _build(self, conf: dict) -> Matcher:
-        name = conf["name"]
-        if name == "topicfm":
-            tconf = dict(conf["topicfm"])
-            weights = Path(str(tconf.get("weights") or ""))
-            if not weights.is_file():
-                message = (
-                    f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
-                    "falling back to SIFT"
-                )
-                if self.fallback != message:
-                    self.fallback = message
-                    logger.warning("!" * 80)
-                    logger.warning("!!! %s", message)
-                    logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
-                    logger.warning("!" * 80)
-                return load_matcher("sift", **conf["sift"])
-            return load_matcher("topicfm", **tconf)  # resolves device "auto" itself
-        return load_matcher(name, **conf.get(name, {}))
+    @property
+    def identities(self) -> dict[str, str]:
+        """Image name -> content identity."""
+        return {n: i.identity for n, i in self.infos.items()}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One row of the stage table: where the output goes, what its key depends on, how to compute it,
+    and what to read back into the scene's result."""
+
+    name: str
+    output: Callable[[SceneRun], Path]
+    depends: Callable[[SceneRun], object]  # hashed with the previous stage's key
+    compute: Callable[[SceneRun, Path], dict | None]
+    collect: Callable[[SceneRun, Path, SceneResult], None]
+    resumable: bool = False  # the stage resumes its own partial output (matching, pair by pair)
+
+
+def _collect_pairs(s: SceneRun, out: Path, result: SceneResult) -> None:
+    s.pairs = read_pairs(out)
+    result.pairs = len(s.pairs)
+
+
+def _compute_matches(s: SceneRun, out: Path) -> dict:
+    counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.identities)
+    return {"counts": counts}
+
+
+def _collect_matches(s: SceneRun, out: Path, result: SceneResult) -> None:
+    info = done_info(out)
+    result.pairs_matched = len(s.pairs) - int(info.get("counts", {}).get("failed", 0))
+
+
+def _cell_px(s: SceneRun) -> float | None:
+    """The merge grid: none for matchers whose detections are shared across pairs."""
+    m = s.matcher
+    return None if isinstance(m, FeatureMatcher) and m.shares_keypoints else float(s.config["merge"]["cell_px"])
+
+
+def _working_scales(s: SceneRun) -> dict[str, float]:
+    """Original / working size of each image for the matcher in use (at least 1: matchers that upsample
+    small images do not make them more precise than their pixels)."""
+    size = s.config["matcher"][s.matcher.name]["max_size"]
+    return {n: max(1.0, max(i.width, i.height) / float(size)) if size else 1.0 for n, i in s.infos.items()}
+
+
+def _collect_verified(s: SceneRun, out: Path, result: SceneResult) -> None:
+    result.pairs_verified = len(read_verified(out))
+
+
+def _compute_mapping(s: SceneRun, out: Path) -> dict:
+    if not read_verified(s.paths["verification"]):
+        out.mkdir()
+        return {"models": {}}
+    models = mapping.run(s.config["mapping"], s.paths["database"], s.scene.image_dir, out)
+    info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values()))}
+    doubt = _doubtful(s, models)
+    if doubt and s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups):
+        info["fallback"] = _map_per_image(s, out, models, doubt)
+    return info
+
+
+def _doubtful(s: SceneRun, models: mapping.Models) -> str | None:
+    """Why a grouped-camera model is doubtful (unregistered images, several models, a high error), or None."""
+    registered, neg_error = mapping.model_score(models)
+    if registered < len(s.names):
+        return f"{registered}/{len(s.names)} images registered"
+    if len(models) > 1:
+        return f"{len(models)} models"
+    if -neg_error > float(s.config["cameras"]["fallback_max_reproj_px"]):
+        return f"mean reprojection error {-neg_error:.2f} px"
+    return None
+
+
+def _map_per_image(s: SceneRun, out: Path, models: mapping.Models, doubt: str) -> dict:
+    """The camera fallback: map again with one camera per image; keep that model only if it registers
+    more images, or as many with a lower mean reprojection error. Returns what was decided."""
+    alt_db, alt_out = s.work / "database-per-image.db", s.work / "sparse-per-image"
+    per_image = {n: i for i, n in enumerate(s.names)}
+    database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs, alt_db)
+    alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out)
+    grouped_score, alt_score = mapping.model_score(models), mapping.model_score(alt)
+    keep = alt_score > grouped_score
+    logger.info("%s: grouped cameras doubtful (%s): per-image cameras give %d images at %.2f px vs %d at %.2f px: %s",
+                s.scene.key, doubt, alt_score[0], -alt_score[1], grouped_score[0], -grouped_score[1],
+                "kept per-image" if keep else "kept grouped")
+    if keep:
+        shutil.rmtree(out)
+        alt_out.rename(out)
+    else:
+        shutil.rmtree(alt_out)
+    alt_db.unlink()
+    return {"doubt": doubt, "kept": "per_image" if keep else "grouped"}
+
+
+def _collect_models(s: SceneRun, out: Path, result: SceneResult) -> None:
+    models = mapping.load_models(out)
+    result.models = len(models)
+    result.best_model = mapping.best_model(models)
+    if result.best_model is None:
+        result.problems.append("no model could be reconstructed")
+        return
+    result.model_dir = str(out / str(result.best_model))
+    result.poses = mapping.poses_by_name(models[result.best_model])
+    result.registered = len(result.poses)
+
+
+def _nothing(s: SceneRun, out: Path, result: SceneResult) -> None:
+    return None
+
+
+STAGE_TABLE: tuple[Stage, ...] = (
+    Stage("pairs", lambda s: s.work / "pairs.txt",
+          lambda s: [s.identities, pairs.pairs_signature(s.config["pairs"], s.config["matcher"]["topicfm"])],
+          lambda s, out: {"counts": pairs.run(s.config["pairs"], s.config["matcher"]["topicfm"], s.scene.image_dir,
+                                              s.names, out)},
+          _collect_pairs),
+    Stage("matches", lambda s: s.work / match_pairs.output_name(s.matcher),
+          lambda s: s.matcher.signature(), _compute_matches, _collect_matches, resumable=True),
+    Stage("keypoints", lambda s: s.work / "keypoints.h5", _cell_px,
+          lambda s, out: keypoints.run(_cell_px(s), s.paths["matches"], s.pairs, out), _nothing),
+    Stage("verification", lambda s: s.work / "verified.h5",
+          lambda s: [s.config["verification"], s.config["run"]["seed"], _working_scales(s)],
+          lambda s, out: verification.run(s.config["verification"], s.paths["keypoints"], s.pairs, out,
+                                          seed=int(s.config["run"]["seed"]), scales=_working_scales(s)),
+          _collect_verified),
+    Stage("database", lambda s: s.work / "database.db",
+          lambda s: [s.config["cameras"], {n: asdict(p) for n, p in s.priors.items()}, s.groups],
+          lambda s, out: database.run(s.config["cameras"], s.priors, s.groups, s.paths["keypoints"],
+                                      s.paths["verification"], s.pairs, out),
+          _nothing),
+    Stage("mapping", lambda s: s.work / "sparse", lambda s: s.config["mapping"], _compute_mapping, _collect_models),
+)
+assert tuple(st.name for st in STAGE_TABLE) == STAGES[1:]
 
 
 @contextlib.contextmanager
@@ -123,22 +218,24 @@ def _timed(result: SceneResult, stage: str) -> Iterator[None]:
         result.times[stage] = round(result.times.get(stage, 0.0) + time.perf_counter() - t0, 3)
 
 
-def _image_priors(scene: SceneInput, conf: dict, result: SceneResult) -> dict[str, CameraPrior]:
-    priors = {}
-    for name in scene.names:
-        path = scene.image_dir / name
-        try:
-            w, h = image_size(path)
-        except ImageError as exc:
-            result.problems.append(str(exc))
-            logger.error("%s: %s", scene.key, exc)
-            continue
-        focal = exif_focal_pixels(path, w, h)
-        priors[name] = CameraPrior(w, h, focal or float(conf["focal_prior"]) * max(w, h), focal is not None)
-    return priors
+def _survey(s: SceneRun, result: SceneResult) -> None:
+    """The images stage: identity, size and EXIF of every image (``images.json``), and camera priors."""
+    survey_path = s.work / "images.json"
+    s.infos, problems = survey_images(s.scene.image_dir, s.scene.names, read_survey(survey_path))
+    for p in problems:
+        logger.error("%s: %s", s.scene.key, p)
+    result.problems += problems
+    write_survey(survey_path, s.infos)
+    s.priors = camera_priors(s.infos, float(s.config["cameras"]["focal_prior"]))
+    s.groups, reason = camera_groups(s.infos, s.config["cameras"]["mode"])
+    logger.info("%s: cameras %s", s.scene.key, reason)
+    s.paths["images"] = survey_path
+    result.files["images"] = survey_path.name
+    result.valid_images = len(s.infos)
 
 
-def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider, stop_after: str | None = None) -> SceneResult:
+def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider,
+                      stop_after: str | None = None) -> SceneResult:
     """Run every stage of one scene in ``work`` (resuming from what is cached); never raises for bad input."""
     result = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems))
     for p in scene.problems:
@@ -146,160 +243,42 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     if not scene.image_dir.is_dir() or not scene.names:
         return result
     work.mkdir(parents=True, exist_ok=True)
-
-    with _timed(result, "images"):
-        priors = _image_priors(scene, config["cameras"], result)
-        write_text_atomic(work / "images.json", json.dumps({n: asdict(p) for n, p in priors.items()}, indent=1, sort_keys=True))
-    result.valid_images = len(priors)
-    names = sorted(priors)
-    if len(names) < 2:
-        msg = f"{scene.image_dir}: {len(names)} usable image(s); at least 2 are needed to reconstruct"
+    s = SceneRun(scene, work, config, matchers)
+    try:
+        with _timed(result, "images"):
+            _survey(s, result)
+    except KeyboardInterrupt:
+        raise Interrupted(scene.key, "images") from None
+    if len(s.names) < 2:
+        msg = f"{scene.image_dir}: {len(s.names)} usable image(s); at least 2 are needed to reconstruct"
         result.problems.append(msg)
         logger.error("%s: %s", scene.key, msg)
         return result
     if stop_after == "images":
         return result
-
-    # Pairs
-    pairs_path = work / "pairs.txt"
-    pairs_key = config_hash(names, pairs_signature(config["pairs"], config["matcher"]))
-
-    def compute_pairs() -> dict:
-        pairs, counts = select_pairs(scene.image_dir, names, config["pairs"], config["matcher"])
-        write_pairs(pairs_path, pairs)
-        return {"counts": counts}
-
-    with _timed(result, "pairs"):
-        result.status["pairs"] = stages.run_stage(pairs_path, pairs_key, compute_pairs)
-        pairs = read_pairs(pairs_path)
-    result.pairs = len(pairs)
-    if stop_after == "pairs":
-        return result
-
-    # Matches (resumable pair by pair inside match_pairs)
-    matcher = matchers.get(config)
-    signature = matcher.signature()
-    matches_path = work / f"matches-{matcher.name}-{config_hash(signature)}.h5"
-    with _timed(result, "matches"):
-        counts = match_pairs(matcher, scene.image_dir, pairs, matches_path)
-    result.status["matches"] = "cached" if counts["matched"] == 0 and counts["failed"] == 0 else "computed"
-    result.pairs_matched = len(pairs) - counts["failed"]
-    if stop_after == "matches":
-        return result
-
-    # Merged keypoints: detector-based matchers already share keypoints across pairs.
-    kp_path = work / "keypoints.h5"
-    cell_px = None if getattr(matcher, "shares_keypoints", False) else float(config["merge"]["cell_px"])
-    kp_key = config_hash(pairs_key, signature, cell_px)
-    with _timed(result, "keypoints"):
-        result.status["keypoints"] = stages.run_stage(
-            kp_path, kp_key, lambda: merge_matches(matches_path, pairs, kp_path, cell_px)
-        )
-    if stop_after == "keypoints":
-        return result
-
-    # Verification
-    ver_path = work / "verified.h5"
-    ver_key = config_hash(kp_key, config["verification"], config["run"]["seed"])
-    with _timed(result, "verification"):
-        result.status["verification"] = stages.run_stage(
-            ver_path, ver_key,
-            lambda: verify_pairs(kp_path, pairs, ver_path, config["verification"], seed=int(config["run"]["seed"])),
-        )
-        verified = read_verified(ver_path)
-    result.pairs_verified = len(verified)
-    if stop_after == "verification":
-        return result
-
-    # Database
-    db_path = work / "database.db"
-    cam = config["cameras"]
-    db_key = config_hash(ver_key, cam, {n: asdict(p) for n, p in priors.items()})
-
-    def compute_database() -> dict:
-        raw = read_all_merged_matches(kp_path, pairs)
-        return write_database(db_path, priors, read_keypoints(kp_path), raw, verified, cam["model"], bool(cam["shared"]))
-
-    with _timed(result, "database"):
-        result.status["database"] = stages.run_stage(db_path, db_key, compute_database)
-    if stop_after == "database":
-        return result
-
-    # Mapping
-    sparse = work / "sparse"
-    map_key = config_hash(db_key, config["mapping"])
-
-    def compute_mapping() -> dict:
-        if not verified:
-            sparse.mkdir()
-            return {"models": {}}
-        models = run_mapping(db_path, scene.image_dir, sparse, config["mapping"])
-        return {"models": {k: m.num_reg_images() for k, m in models.items()}}
-
-    with _timed(result, "mapping"):
-        result.status["mapping"] = stages.run_stage(sparse, map_key, compute_mapping)
-        models = load_models(sparse)
-    result.models = len(models)
-    result.best_model = best_model(models)
-    if result.best_model is not None:
-        result.model_dir = str(sparse / str(result.best_model))
-        result.poses = poses_by_name(models[result.best_model])
-        result.registered = len(result.poses)
-    else:
-        result.problems.append("no model could be reconstructed")
+    previous = stage_key(s.identities)
+    for stage in STAGE_TABLE:
+        try:
+            with _timed(result, stage.name):
+                out = stage.output(s)
+                key = stage_key(previous, stage.depends(s))
+                result.status[stage.name] = run_stage(out, key, functools.partial(stage.compute, s, out),
+                                                      resumable=stage.resumable)
+                s.keys[stage.name], s.paths[stage.name], previous = key, out, key
+                result.files[stage.name] = out.name
+                _write_manifest(s, result)
+                stage.collect(s, out, result)
+        except KeyboardInterrupt:
+            raise Interrupted(scene.key, stage.name) from None
+        if stop_after == stage.name:
+            break
     return result
 
 
-def seed_everything(seed: int) -> None:
-    """Seed Python, NumPy, OpenCV and torch (when loaded) so runs are repeatable."""
-    import sys
-
-    import cv2
-
-    random.seed(seed)
-    np.random.seed(seed)
-    cv2.setRNGSeed(seed)
-    if "torch" in sys.modules:
-        sys.modules["torch"].manual_seed(seed)
-
-
-@dataclass
-class RunSummary:
-    """Everything a run did: the layout found, the matcher used (and any fallback), per-scene results."""
-
-    layout: str
-    matcher: str
-    matcher_fallback: str | None
-    submission: str
-    scenes: list[SceneResult]
-    total_time: float = 0.0
-    split: str | None = None
-
-    def to_json(self) -> dict:
-        """A JSON-serialisable form for ``summary.json``."""
-        return {
-            "layout": self.layout,
-            "split": self.split,
-            "matcher": self.matcher,
-            "matcher_fallback": self.matcher_fallback,
-            "submission": self.submission,
-            "total_time": round(self.total_time, 3),
-            "scenes": [s.to_json() for s in self.scenes],
-        }
-
-    def table(self) -> str:
-        """The per-scene summary as a Markdown table."""
-        head = "| scene | images | pairs | matched | verified | registered | " + " | ".join(STAGES) + " | notes |"
-        sep = "|" + "---|" * (7 + len(STAGES))
-        lines = [head, sep]
-        for s in self.scenes:
-            times = " | ".join(f"{s.times[k]:.1f}s" if k in s.times else "-" for k in STAGES)
-            note = s.error or ("; ".join(s.problems[:2]) if s.problems else "")
-            lines.append(
-                f"| {s.key} | {s.images} | {s.pairs} | {s.pairs_matched} | {s.pairs_verified} | "
-                f"{s.registered}/{s.images} | {times} | {note} |"
-            )
-        return "\n".join(lines)
+def _write_manifest(s: SceneRun, result: SceneResult) -> None:
+    """``stages.json``: each stage's output file, key and status in this run (read by the pictures)."""
+    manifest = {name: {"file": s.paths[name].name, "key": s.keys[name], "status": result.status[name]} for name in s.keys}
+    write_text_atomic(s.work / "stages.json", json.dumps(manifest, indent=1, sort_keys=True))
 
 
 def run(
@@ -311,11 +290,15 @@ def run(
     split: str | None = None,
     stop_after: str | None = None,
     plan: Callable[[SceneInput, dict, float], dict] | None = None,
+    fresh: bool = False,
 ) -> RunSummary:
     """Reconstruct every scene of ``data`` and write the submission ``out``; see the module docstring.
 
     ``plan(scene, config, elapsed_seconds)``, when given, returns the config to use for that scene
-    (e.g. a time budget that lowers resolution or pair counts for late scenes).
+    (e.g. a time budget that lowers resolution or pair counts for late scenes). The registered rows of
+    an existing submission at ``out`` are kept for every scene this run does not finish (interrupted,
+    failed, or stopped early), so a rerun never leaves fewer results than it started from; ``fresh``
+    ignores them and clears each scene's cached stages first.
     """
     t0 = time.perf_counter()
     work, out = Path(work), Path(out)
@@ -324,28 +307,31 @@ def run(
     work.mkdir(parents=True, exist_ok=True)
     save_config(config, work / "config.yaml")
     seed_everything(int(config["run"]["seed"]))
-    try:
-        import pycolmap
-
-        pycolmap.logging.minloglevel = int(config["run"].get("colmap_log_level", 2))
-    except AttributeError:  # pragma: no cover - older pycolmap
-        pass
+    set_colmap_log_level(int(config["run"]["colmap_log_level"]))
     matchers = MatcherProvider(config)
-    poses: dict[tuple[str, str, str], Pose] = {}
+    matchers.get()  # unusable weights are an error now, before any scene (a missing file falls back to SIFT)
+    poses: dict[tuple[str, str, str], Pose] = {} if fresh else read_previous_submission(out, layout.rows)
+    if poses:
+        logger.info("%s: keeping its %d registered row(s) until their scenes are redone (--fresh to start over)",
+                    out, len(poses))
     results = []
     write_submission(out, layout.rows, poses)
     for scene in layout.scenes:
         logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
+        scene_work = work / scene.dataset / scene.scene
+        if fresh and scene_work.is_dir():
+            shutil.rmtree(scene_work)
         scene_config = plan(scene, config, time.perf_counter() - t0) if plan else config
         try:
-            res = reconstruct_scene(scene, work / scene.dataset / scene.scene, scene_config, matchers, stop_after)
+            res = reconstruct_scene(scene, scene_work, scene_config, matchers, stop_after)
         except Exception as exc:  # one broken scene must not cost the others their rows
+            if fatal_io_error(exc):
+                raise  # a full or unwritable disk: the next scene would fail the same way
             logger.error("scene %s failed: %s", scene.key, exc)
             logger.debug("%s", traceback.format_exc())
             res = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems), error=f"{type(exc).__name__}: {exc}")
+        _merge_poses(poses, scene, res)
         results.append(res)
-        for name, pose in res.poses.items():
-            poses[(scene.dataset, scene.scene, name)] = pose
         write_submission(out, layout.rows, poses)
         logger.info("scene %s: %d/%d registered (%s)%s", scene.key, res.registered, res.images,
                     ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()),
@@ -356,75 +342,18 @@ def run(
     return summary
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``reconstruct`` command's options."""
-    p = argparse.ArgumentParser(
-        prog="python -m pipeline reconstruct",
-        description="Reconstruct IMC2023/IMC2024 scenes or a folder of images and write an IMC submission.",
-    )
-    p.add_argument("--data", type=Path, default=None,
-                   help="competition root (train/, test/) or a folder of images; default: the embedded synthetic "
-                        "scene, rendered on first use into WORK/synthetic-data")
-    p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
-    p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
-    p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
-    p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
-    p.add_argument("--scenes", nargs="+", metavar="DATASET/SCENE", help="only these scenes")
-    p.add_argument("--split", choices=["train", "test"], help="which split to use (default: test when a sample submission exists)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
-    p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
-    return p
-
-
-def default_data(work: Path) -> Path:
-    """The embedded default input: a 12-image synthetic scene with exact ground truth, rendered once."""
-    from pipeline.synth import make_scene
-
-    root = work / "synthetic-data"
-    if not (root / "train" / "train_labels.csv").exists():
-        logger.info("no --data given: rendering the embedded synthetic scene into %s", root)
-        make_scene(root, n_images=12, seed=0)
-    return root
-
-
-def score_against_labels(data: Path, split: str | None, submission: Path) -> dict[str, dict] | None:
-    """IMC2023 and IMC2024 scores of a train-split submission when its labels are present, else None."""
-    from pipeline.evaluate import evaluate
-
-    folder = data / "train"
-    labels, thresholds = folder / "train_labels.csv", folder / "train_thresholds.csv"
-    if split == "test" or not labels.is_file() or not thresholds.is_file():
-        return None
-    return {m: evaluate(labels, thresholds, submission, metric=m, allow_missing=True) for m in ("imc2023", "imc2024")}
-
-
-def cli(argv: list[str]) -> int:
-    """``python -m pipeline reconstruct``: run, print the per-scene summary (and scores on labelled data)."""
-    args = build_parser().parse_args(argv)
-    overrides = list(args.overrides)
-    if args.matcher:
-        overrides.append(f"matcher.name={args.matcher}")
-    try:
-        config = load_config(args.config, overrides)
-        data = args.data if args.data is not None else default_data(args.work)
-        summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after)
-    except (ConfigError, LayoutError) as exc:
-        logger.error("%s", exc)
-        return 2
-    print(summary.table())
-    if summary.matcher_fallback:
-        print(f"\nNOTE: {summary.matcher_fallback}")
-    if args.stop_after is None:
-        try:
-            scores = score_against_labels(data, summary.split, args.out)
-        except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
-            logger.warning("could not score against the train labels: %s", exc)
-            scores = None
-        if scores:
-            ran = {s.key for s in summary.scenes}
-            print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
-            for key in sorted(ran & set(scores["imc2023"]["scenes"])):
-                print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
-    print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
-    return 0
+def _merge_poses(poses: dict[tuple[str, str, str], Pose], scene: SceneInput, res: SceneResult) -> None:
+    """Replace a scene's rows by this run's poses when the scene was reconstructed to the end; otherwise
+    keep the rows an earlier submission had for it (and say so)."""
+    keys = [(scene.dataset, scene.scene, n) for n in scene.names]
+    if "mapping" not in res.status:
+        kept = sum(k in poses for k in keys)
+        if kept:
+            res.kept_previous = kept
+            logger.warning("scene %s was not finished: keeping its %d registered row(s) from the earlier submission",
+                           scene.key, kept)
+        return
+    for k in keys:
+        poses.pop(k, None)
+    for name, pose in res.poses.items():
+        poses[(scene.dataset, scene.scene, name)] = pose

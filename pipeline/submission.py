@@ -7,14 +7,18 @@ R = identity, t = zero.
 
 from __future__ import annotations
 
+import csv
+import logging
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.atomic import write_csv_atomic
+from pipeline.geometry import Pose
 from pipeline.layout import SUBMISSION_COLUMNS, Row
 
-Pose = tuple[np.ndarray, np.ndarray]
+logger = logging.getLogger(__name__)
+
 FALLBACK_POSE: Pose = (np.eye(3), np.zeros(3))
 
 
@@ -35,3 +39,33 @@ def submission_rows(rows: list[Row], poses: dict[tuple[str, str, str], Pose]) ->
 def write_submission(path: str | Path, rows: list[Row], poses: dict[tuple[str, str, str], Pose]) -> None:
     """Write the submission CSV atomically."""
     write_csv_atomic(path, SUBMISSION_COLUMNS, submission_rows(rows, poses))
+
+
+def read_previous_submission(path: str | Path, rows: list[Row]) -> dict[tuple[str, str, str], Pose]:
+    """The registered poses of an earlier submission at ``path`` for the rows of this run.
+
+    Rows with the fallback pose, rows this run does not expect and malformed rows are ignored; an
+    unreadable file gives nothing (with a warning), so a broken old file never stops a run.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    wanted = {(r.image_path, r.dataset, r.scene): (r.dataset, r.scene, r.name) for r in rows}
+    poses: dict[tuple[str, str, str], Pose] = {}
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            for rec in csv.DictReader(fh):
+                key = wanted.get((rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or ""))
+                if key is None:
+                    continue
+                try:
+                    R = np.array([float(v) for v in (rec.get("rotation_matrix") or "").split(";")]).reshape(3, 3)
+                    t = np.array([float(v) for v in (rec.get("translation_vector") or "").split(";")]).reshape(3)
+                except ValueError:
+                    continue
+                if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and not (np.array_equal(R, np.eye(3)) and not t.any()):
+                    poses[key] = (R, t)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)
+        return {}
+    return poses

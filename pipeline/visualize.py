@@ -6,6 +6,7 @@ into an ``Axes`` the caller owns, so notebooks and scripts share the same code.
 
 from __future__ import annotations
 
+import json
 import logging
 import sys
 from collections.abc import Mapping
@@ -15,11 +16,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.metrics.rotations import camera_centres as metric_camera_centres
-
 from pipeline.images import read_image
-from pipeline.match_pairs import read_all_matches
-from pipeline.pairs import Pair, read_pairs
+from pipeline.io.matches_h5 import read_matches
+from pipeline.io.pairs_file import Pair, read_pairs
+from pipeline.mapping import poses_by_name
+from pipeline.metrics.rotations import camera_centres as metric_camera_centres
 
 if TYPE_CHECKING:
     import pycolmap
@@ -109,11 +110,15 @@ def draw_matches(
 
 
 def matches_file(scene_work: str | Path) -> Path:
-    """The newest ``matches-*.h5`` of a scene's work folder (the one the last run wrote)."""
-    files = sorted(Path(scene_work).glob("matches-*.h5"), key=lambda p: (p.stat().st_mtime_ns, p.name))
-    if not files:
-        raise FileNotFoundError(f"{scene_work}: no matches-*.h5 (run the pipeline with stop_after='matches' first)")
-    return files[-1]
+    """The matches file the last run of a scene used, as recorded in its ``stages.json``."""
+    manifest = Path(scene_work) / "stages.json"
+    try:
+        path = Path(scene_work) / json.loads(manifest.read_text(encoding="utf-8"))["matches"]["file"]
+    except (OSError, ValueError, KeyError):
+        raise FileNotFoundError(f"{manifest}: no matches stage recorded (run the pipeline with stop_after='matches' first)") from None
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: recorded in {manifest} but missing (rerun the pipeline)")
+    return path
 
 
 def draw_scene_pair(image_dir: str | Path, scene_work: str | Path, path: str | Path, pair: Pair | None = None) -> tuple[Pair, int]:
@@ -126,7 +131,7 @@ def draw_scene_pair(image_dir: str | Path, scene_work: str | Path, path: str | P
     if not pairs:
         raise ValueError(f"{scene_work}/pairs.txt lists no pairs")
     source = matches_file(scene_work)
-    matches = read_all_matches(source, pairs)
+    matches = read_matches(source, pairs)
     best = max(pairs, key=lambda p: len(matches[p]["keypoints0"]))  # first of the sorted pairs on ties
     m = matches[best]
     draw_matches(image_dir / best[0], image_dir / best[1], m["keypoints0"], m["keypoints1"], path,
@@ -169,8 +174,6 @@ def plot_cameras(cameras: pycolmap.Reconstruction | PoseMap, path_or_ax: str | P
     """
     plt = _pyplot()
     if not isinstance(cameras, Mapping):
-        from pipeline.mapping import poses_by_name
-
         cameras = poses_by_name(cameras)
     names, centres, views, ups = camera_centres(cameras)
     fig = None

@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pipeline.submission import write_submission
-import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
@@ -23,6 +23,8 @@ from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.layout import detect_layout  # noqa: E402
 from pipeline.matchers import load_matcher  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
+
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 
 
 def test_twoview_homography_with_sift_gives_positive_auc(pairs_data: Path) -> None:

@@ -8,10 +8,13 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pipeline.cli import main
 from pipeline.metrics.imc2022 import evaluate_fundamental, mean_average_accuracy
 from pipeline.synth import make_scene
+
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 
 
 def test_fmatrix_submission_recovers_relative_poses(tmp_path: Path) -> None:

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from pipeline.metrics import imc2022, imc2023, imc2024, imc2025, twoview
-from pipeline.metrics.rotations import camera_centres, quaternion_from_matrix, rotation_error_deg
+from pipeline.metrics.rotations import (
+    camera_centres,
+    pose_problems,
+    quaternion_from_matrix,
+    rotation_error_deg,
+)
 from pipeline.metrics.tables import read_pairs
 
 TH_Q = np.linspace(1, 10, 10)
@@ -123,6 +128,31 @@ def test_imc2023_thresholds_are_inclusive():
     assert imc2023.mean_average_accuracy([2.0], [0.1], [1.0, 2.0], [0.1, 0.1]) == 0.5
 
 
+def test_imc2023_unregistered_cameras_fail_all_their_pairs():
+    R, t = random_scene(5, seed=17)
+    pred_R, pred_t = R.copy(), t.copy()
+    pred_R[1] = np.nan  # would make the eigen-decomposition fail
+    pred_t[3] = np.inf
+    err_q, err_t = imc2023.pairwise_errors(R, t, pred_R, pred_t)
+    i, j = np.triu_indices(5, k=1)
+    touched = np.isin(i, [1, 3]) | np.isin(j, [1, 3])
+    assert np.all(np.isinf(err_q[touched]) & np.isinf(err_t[touched]))
+    assert err_q[~touched].max() < 1e-5 and err_t[~touched].max() < 1e-9
+    assert imc2023.score_scene(R, t, pred_R, pred_t, TH_Q, TH_T) == pytest.approx(3 / 10)
+    registered = np.array([True, True, False, True, True])
+    assert imc2023.score_scene(R, t, R, t, TH_Q, TH_T, registered=registered) == pytest.approx(6 / 10)
+
+
+def test_pose_problems():
+    R = np.stack([np.eye(3), rot([0.3, -0.2, 1.0]), np.diag([-1.0, 1, 1]), 2 * np.eye(3), np.eye(3),
+                  np.eye(3) + 1e-5])
+    t = np.zeros((6, 3))
+    t[4, 0] = np.nan
+    non_finite, not_rotation = pose_problems(R, t)
+    assert non_finite.tolist() == [False, False, False, False, True, False]
+    assert not_rotation.tolist() == [False, False, True, True, False, False]
+
+
 # ---------------------------------------------------------------- IMC 2024
 def test_imc2024_self_and_similarity_invariance():
     R, t = random_scene(10, seed=8)
@@ -149,6 +179,17 @@ def test_imc2024_missing_cameras_lower_the_score_exactly(dropped):
     pred_t = t.copy()
     pred_t[:dropped] = np.nan  # missing from the submission
     assert imc2024.score_scene(R, t, R, pred_t, TH_C) == pytest.approx((m - dropped - 3) / (m - 3))
+
+
+def test_imc2024_one_absurdly_far_camera_is_just_unregistered():
+    m = 9
+    R, t = random_scene(m, seed=18)
+    far = t.copy()
+    far[2] = [1e300, -1e300, 1e300]
+    nan = t.copy()
+    nan[2] = np.nan
+    assert imc2024.score_scene(R, t, R, far, TH_C) == imc2024.score_scene(R, t, R, nan, TH_C) == pytest.approx(
+        (m - 1 - 3) / (m - 3))
 
 
 def test_imc2024_one_displaced_camera():
@@ -187,7 +228,7 @@ def test_imc2025_perfect_clustering_scores_one():
 
 
 def test_imc2025_split_scene_scores_only_the_larger_piece():
-    scenes, centres, th = two_scene_dataset()
+    scenes, centres, _ = two_scene_dataset()
     scenes, centres = scenes[:10], centres[:10]
     user = ["c0"] * 7 + ["c1"] * 3
     result = imc2025.score_dataset(scenes, centres, user, centres, {"A": TH_C})
@@ -218,6 +259,21 @@ def test_imc2025_outliers_do_not_enter_clusterness():
     user[18:] = ["A"] * 3
     result = imc2025.score_dataset(scenes, centres, user, centres, th)
     assert result.clusterness == pytest.approx(18 / 21)
+
+
+def test_imc2025_maa_kept_when_a_scene_falls_on_the_outliers_column():
+    scenes, centres, th = two_scene_dataset()
+    user = ["A"] * 10 + ["outliers"] * 11  # B and the GT outliers all labelled outliers
+    # outliers first in the file: B's best cluster (all overlaps 0) is the outliers column, of size 0
+    result = imc2025.score_dataset(scenes, centres, user, centres, th, cluster_order=["outliers", "A"])
+    numerator = 4 * (10 - 3)  # 6 thresholds, 2 skipped
+    assert result.scene_cluster["B"] == "outliers"
+    assert result.maa == pytest.approx(numerator / (4 * (10 + 0 - 2 * 3)))  # 1.75: the official value
+    assert result.maa_kept == pytest.approx(numerator / (4 * (10 + 8 - 2 * 3)))
+    assert result.clusterness == 1.0
+    result = imc2025.score_dataset(scenes, centres, user, centres, th, cluster_order=["A", "outliers"])
+    assert result.scene_cluster["B"] == "A"
+    assert result.maa == result.maa_kept == pytest.approx(numerator / 48)
 
 
 # ---------------------------------------------------------------- two-view

@@ -17,6 +17,8 @@ from pipeline.evaluate import evaluate
 from pipeline.synth import load_scene, make_scene
 from pipeline.visualize import camera_centres, plot_cameras, top_down_basis
 
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
+
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "kaggle_submission.ipynb"
 N_IMAGES = 8

@@ -16,11 +16,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import load_config
-from pipeline.pairs import pairs_from_similarity, read_pairs, select_pairs, write_pairs
-from pipeline.prematch import prematch_pairs
+from pipeline.config import defaults, load_config
+from pipeline.io.pairs_file import read_pairs, write_pairs
+from pipeline.matchers import topicfm as topicfm_matcher
+from pipeline.pairs import pairs_from_similarity, select_pairs
+from pipeline.pairs.prematch import prematch_pairs
 from pipeline.reconstruct import run
 from pipeline.synth import SynthScene, covisible_pairs, make_scene
+
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 
 RING = 60
 STRONG_OVERLAP = 0.5
@@ -182,14 +186,13 @@ class FakeTopicFM:
 
 
 def test_topics_pairs_images_sharing_topics(arc, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    topicfm = pytest.importorskip("pipeline.matchers.topicfm", reason="TopicFM matcher not available")
-    monkeypatch.setattr(topicfm, "TopicFMMatcher", FakeTopicFM)
+    monkeypatch.setattr(topicfm_matcher, "TopicFMMatcher", FakeTopicFM)
     weights = tmp_path / "fake.ckpt"
     weights.write_bytes(b"stand-in")
     scene, _ = arc
     pairs, counts = select_pairs(
         scene.image_dir, scene.names, pairs_conf("strategies=[topics]", "topics.top_k=3"),
-        {"topicfm": {"weights": str(weights), "device": "cpu"}},
+        {**defaults("matcher.topicfm"), "weights": str(weights), "device": "cpu"},
     )
     within = [(a, b) for a, b in pairs if int(a[:4]) // 4 == int(b[:4]) // 4]
     assert counts == {"topics": len(pairs)}
@@ -203,7 +206,8 @@ def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.Lo
     names = scene.names[:21]
     with caplog.at_level(logging.WARNING, logger="pipeline.pairs"):
         pairs, counts = select_pairs(
-            scene.image_dir, names, pairs_conf("strategies=[topics,retrieval]"), {"topicfm": {"weights": "missing.ckpt"}}
+            scene.image_dir, names, pairs_conf("strategies=[topics,retrieval]"),
+            {**defaults("matcher.topicfm"), "weights": "missing.ckpt"}
         )
     assert counts == {"retrieval": len(pairs)}
     assert "'topics' skipped" in caplog.text and "missing.ckpt" in caplog.text
@@ -211,13 +215,13 @@ def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.Lo
 
 def test_unknown_strategy_or_key_is_a_clear_error(arc) -> None:
     scene, _ = arc
-    with pytest.raises(ValueError, match="pairs.strategies must be a list of.*netvlad"):
+    with pytest.raises(ValueError, match="pairs.strategies=.*netvlad.*must be a list of exhaustive"):
         pairs_conf("strategies=[netvlad]")  # refused by load_config before anything runs
     conf = pairs_conf()
     conf["strategies"] = ["netvlad"]
-    with pytest.raises(ValueError, match="unknown pair strategies.*netvlad"):
+    with pytest.raises(ValueError, match="pairs.strategies=.*netvlad.*must be a list of"):
         select_pairs(scene.image_dir, scene.names, conf)
     conf = pairs_conf()
     conf["retrieval"]["topk"] = 3  # a typo that bypassed load_config's validation
-    with pytest.raises(ValueError, match="pairs.retrieval.*topk"):
+    with pytest.raises(ValueError, match="unknown config key.*pairs.retrieval.topk"):
         select_pairs(scene.image_dir, scene.names, conf)

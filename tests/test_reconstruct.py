@@ -12,6 +12,8 @@ from pipeline.evaluate import evaluate
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
 
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
+
 N_IMAGES = 8
 
 
@@ -147,7 +149,7 @@ def test_global_mapping_and_shared_camera_options(synth_root: Path, full_run, tm
     _, reference = full_run
     copy = tmp_path / "work"
     shutil.copytree(reference.parent / "work", copy)
-    summary = run(synth_root, tmp_path / "g.csv", fast_config("mapping.method=global", "cameras.shared=true"), work=copy)
+    summary = run(synth_root, tmp_path / "g.csv", fast_config("mapping.method=global", "cameras.mode=per_size"), work=copy)
     (scene,) = summary.scenes
     assert scene.status["verification"] == "cached" and scene.status["database"] == "computed"
     assert scene.registered == N_IMAGES

@@ -8,10 +8,12 @@ import h5py
 import numpy as np
 import pytest
 
+from pipeline import keypoints
 from pipeline.config import ConfigError, apply_overrides, load_config
-from pipeline.database import shift_fundamental
-from pipeline.keypoints import merge_matches, one_to_one, read_keypoints
-from pipeline.match_pairs import pair_done
+from pipeline.geometry import shift_fundamental
+from pipeline.io.keypoints_h5 import read_keypoints
+from pipeline.io.matches_h5 import pair_done
+from pipeline.keypoints import one_to_one
 
 
 def _write_matches(path: Path, pairs: dict) -> None:
@@ -29,14 +31,14 @@ def test_merge_makes_tracks_across_pairs(tmp_path: Path) -> None:
         ("B", "C"): (np.array([[50.6, 60.9]], np.float32), np.array([[90.0, 20.0]], np.float32), np.array([0.9], np.float32)),
     }
     _write_matches(tmp_path / "m.h5", pairs)
-    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k.h5", cell_px=2.0)
+    keypoints.run(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
     kps = read_keypoints(tmp_path / "k.h5")
     assert len(kps["B"]) == 1  # one keypoint for both observations: a track A-B-C
     np.testing.assert_allclose(kps["B"][0], [50.6, 60.9], atol=1e-5)  # the better-scored position
     with h5py.File(tmp_path / "k.h5") as fh:
         assert fh["matches/A/B"][()].tolist() == [[0, 0]]
         assert fh["matches/B/C"][()].tolist() == [[0, 0]]
-    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5", cell_px=0.25)
+    keypoints.run(0.25, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
     assert len(read_keypoints(tmp_path / "k2.h5")["B"]) == 2  # a finer grid keeps them apart
 
 
@@ -80,6 +82,8 @@ def test_pair_done_requires_complete_flag(tmp_path: Path) -> None:
         assert not pair_done(fh, "a", "b")
         fh["a/b"].attrs["complete"] = True
         assert pair_done(fh, "a", "b") and not pair_done(fh, "a", "c")
+        fh["a/b"].attrs["images"] = "id-a|id-b"
+        assert pair_done(fh, "a", "b", "id-a|id-b") and not pair_done(fh, "a", "b", "id-a|changed")
 
 
 def test_exif_focal_length_becomes_the_prior(tmp_path: Path) -> None:
@@ -118,7 +122,7 @@ def test_exact_merging_for_detector_keypoints(tmp_path: Path) -> None:
                      np.array([0.5, 0.4], np.float32)),
     }
     _write_matches(tmp_path / "m.h5", pairs)
-    info = merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k.h5", cell_px=None)
+    info = keypoints.run(None, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
     assert info == {"keypoints": 4, "matches": 2}  # 0.5 px apart: kept apart without a grid
-    merge_matches(tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5", cell_px=2.0)
+    keypoints.run(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
     assert len(read_keypoints(tmp_path / "k2.h5")["A"]) == 1

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import json
+import re
 from pathlib import Path
 
 import cv2
@@ -235,6 +237,7 @@ def test_depth_warp_reproduces_neighbour_image(scene12: synth.SynthScene) -> Non
     assert exact > correlation(1.0) + 0.05  # a one-pixel error is clearly worse
 
 
+@pytest.mark.slow
 def test_determinism(tmp_path: Path) -> None:
     def render(folder: str, seed: int) -> dict[str, bytes]:
         out = tmp_path / folder
@@ -251,6 +254,7 @@ def test_determinism(tmp_path: Path) -> None:
     assert all(other[k] != first[k] for k in first if k.endswith(".png"))
 
 
+@pytest.mark.slow
 def test_scene_is_fully_reconstructable(scene12: synth.SynthScene, tmp_path: Path) -> None:
     models = _reconstruct(scene12, tmp_path)
     assert models, "incremental mapping returned no model"
@@ -277,3 +281,174 @@ def test_covisible_pairs(tmp_path: Path) -> None:
     assert max(opposite) < 0.05
     kept = synth.covisible_pairs(scene, min_overlap=0.3)
     assert kept and all(c >= 0.3 for _, _, c in kept) and len(kept) < len(overlap)
+
+
+# ----------------------------------------------------------------------------------------------
+# Harder variants (texture, in-plane rotation, intrinsics groups, wide baseline, full ring)
+
+
+@pytest.fixture(scope="module")
+def plain320(tmp_path_factory: pytest.TempPathFactory) -> synth.SynthScene:
+    """Three upright views at 320x240, the reference of the harder variants (same seed)."""
+    return synth.make_scene(tmp_path_factory.mktemp("plain320"), n_images=3, size=(320, 240))
+
+
+def _gradient_energy(path: Path, plane_id: np.ndarray) -> float:
+    """Mean squared Sobel gradient of the grey image over surface pixels away from plane edges."""
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    gx, gy = cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1)
+    edges = cv2.dilate(cv2.Canny(plane_id.astype(np.uint8) + 1, 0, 0), np.ones((5, 5), np.uint8)) > 0
+    inside = (plane_id >= 0) & ~edges
+    assert inside.mean() > 0.5
+    return float(np.mean((gx**2 + gy**2)[inside]))
+
+
+def test_low_texture_has_little_gradient_energy(plain320: synth.SynthScene, tmp_path: Path) -> None:
+    low = synth.make_scene(tmp_path, n_images=3, size=(320, 240), texture="low")
+    for name in ("0000.png", "0002.png"):
+        np.testing.assert_array_equal(low.R[name], plain320.R[name])  # same geometry, only the texture changes
+        _, plane_id = synth.render_depth(low, name)
+        normal = _gradient_energy(plain320.image_paths[name], plane_id)
+        faint = _gradient_energy(low.image_paths[name], plane_id)
+        assert faint < 0.1 * normal
+    gray = cv2.imread(str(low.image_paths["0000.png"]), cv2.IMREAD_GRAYSCALE)
+    assert len(cv2.SIFT_create().detect(gray)) < 200  # the normal texture gives more than 1000
+    with pytest.raises(ValueError, match="texture"):
+        synth.make_scene(tmp_path, n_images=2, size=(64, 48), texture="none")
+
+
+def test_rotated_views_are_rot90_of_upright_views_with_rolled_poses(plain320: synth.SynthScene,
+                                                                      tmp_path: Path) -> None:
+    rotations = {"0000.png": 90, "0001.png": 180, "0002.png": 270}
+    rotated = synth.make_scene(tmp_path, n_images=3, size=(320, 240), rotate_views={0: 90, 1: 180, 2: 270})
+    assert rotated.rotation_deg == rotations
+    quarter = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera axes under one np.rot90
+    for name, degrees in rotations.items():
+        turns = degrees // 90
+        upright = cv2.imread(str(plain320.image_paths[name])).astype(np.int16)
+        image = cv2.imread(str(rotated.image_paths[name])).astype(np.int16)
+        assert image.shape == np.rot90(upright, turns).shape
+        diff = np.abs(image - np.rot90(upright, turns))
+        assert diff.max() <= 2 and diff.mean() < 0.01  # rendered from the rolled camera, not rotated afterwards
+        # The pose is the upright one rolled about the optical axis: same centre, R differs by the roll.
+        roll = np.linalg.matrix_power(quarter, turns)
+        np.testing.assert_allclose(rotated.R[name], roll @ plain320.R[name], atol=1e-15)
+        np.testing.assert_allclose(rotated.centre(name), plain320.centre(name), atol=1e-12)
+        angle = np.degrees(np.arccos(np.clip((np.trace(rotated.R[name] @ plain320.R[name].T) - 1) / 2, -1, 1)))
+        assert angle == pytest.approx(degrees if degrees <= 180 else 360 - degrees)
+    # Calibration follows the portrait views: swapped size and principal point, same focal length.
+    gt = _labels(rotated)
+    _, calib = _read_csv(rotated.calibration_csv)
+    sizes = {Path(r["image_path"]).name: (int(r["width"]), int(r["height"])) for r in calib}
+    assert sizes == {"0000.png": (240, 320), "0001.png": (320, 240), "0002.png": (240, 320)}
+    assert (gt["0000.png"][0][0, 2], gt["0000.png"][0][1, 2]) == (119.5, 159.5)
+    assert gt["0000.png"][0][0, 0] == plain320.K["0000.png"][0, 0]
+    loaded = synth.load_scene(rotated.root)
+    assert loaded.sizes == rotated.sizes and loaded.rotation_deg == rotations
+    overlap = {(a, b): c for a, b, c in synth.covisible_pairs(loaded, min_overlap=0.0)}
+    upright_overlap = {(a, b): c for a, b, c in synth.covisible_pairs(plain320, min_overlap=0.0)}
+    for pair, value in upright_overlap.items():
+        assert overlap[pair] == pytest.approx(value, abs=0.05)
+    # A fraction picks that share of the views (seeded) and leaves the others upright.
+    some = synth.geometry.choose_rotations(0.5, 8, np.random.default_rng(0))
+    assert len(some) == 4 and set(some.values()) <= {90, 180, 270}
+    assert synth.geometry.choose_rotations(0.5, 8, np.random.default_rng(0)) == some
+
+
+def test_two_intrinsics_groups_from_the_command_line(tmp_path: Path) -> None:
+    assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "4", "--size", "96x64", "--cameras", "2"]) == 0
+    _, calib = _read_csv(tmp_path / "train" / "calibration.csv")
+    K = [_floats(r["calibration_matrix"]).reshape(3, 3) for r in calib]
+    focals = [k[0, 0] for k in K]
+    assert focals[0] == focals[2] and focals[1] == focals[3]  # view i in group i % 2
+    assert focals[1] == pytest.approx(0.7 * focals[0])
+    assert len({round(f, 9) for f in focals}) == 2
+    assert all(k[1, 1] == k[0, 0] and (k[0, 2], k[1, 2]) == (47.5, 31.5) for k in K)
+
+
+def _azimuth_steps(scene_or_views: list[np.ndarray]) -> np.ndarray:
+    azimuths = np.degrees([np.arctan2(c[1], c[0]) for c in scene_or_views])
+    return (np.diff(azimuths) + 180) % 360 - 180
+
+
+def test_wide_baseline_arc(tmp_path: Path) -> None:
+    assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "5", "--size", "96x64", "--wide-baseline"]) == 0
+    scene = synth.load_scene(tmp_path)
+    steps = _azimuth_steps([scene.centre(n) for n in scene.names])
+    assert np.all(np.abs(steps) > 25 * 0.65) and np.all(np.abs(steps) < 25 * 1.35)
+    assert abs(np.mean(steps)) == pytest.approx(25, abs=3)
+    for wide, step in ((False, 10.0), (30.0, 30.0)):
+        _, views = synth.geometry.design_scene((0,), 6, (96, 64), wide_baseline=wide)
+        steps = _azimuth_steps([-v.R.T @ v.t for v in views])
+        assert abs(np.mean(steps)) == pytest.approx(step, rel=0.12)
+
+
+def test_many_views_cover_a_full_ring() -> None:
+    _, views = synth.geometry.design_scene((0,), 48, (640, 480))
+    steps = _azimuth_steps([-v.R.T @ v.t for v in views])
+    assert np.all(np.abs(steps - np.mean(steps)) < 0.35 * 7.5)
+    assert abs(np.sum(steps)) == pytest.approx(360 - 7.5, abs=5)  # 48 steps of 7.5 degrees close the ring
+
+
+# ----------------------------------------------------------------------------------------------
+# IMC2025 dataset
+
+
+def test_imc2025_dataset(tmp_path: Path) -> None:
+    options = {"n_scenes": 2, "n_distractors": 3, "images_per_scene": 4, "size": (160, 120), "seed": 3}
+    data = synth.make_imc2025(tmp_path / "one", sample_submission=True, **options)
+    folder = tmp_path / "one" / "train" / "synthetic"
+    assert data.image_dir == folder
+    entries = sorted(folder.iterdir())
+    assert all(p.is_file() for p in entries)  # flat: no scene folders
+    names = [p.name for p in entries]
+    assert len(names) == 2 * 4 + 3
+    assert all(re.fullmatch(r"[0-9a-f]{16}\.png", n) for n in names)  # nothing about the scene in the name
+    assert cv2.imread(str(entries[0])).shape == (120, 160, 3)
+
+    columns, labels = _read_csv(tmp_path / "one" / "train" / "train_labels.csv")
+    assert columns == ["dataset", "scene", "image", "rotation_matrix", "translation_vector"]
+    assert sorted(r["image"] for r in labels) == names  # every image exactly once
+    by_scene: dict[str, list[str]] = {}
+    for row in labels:
+        by_scene.setdefault(row["scene"], []).append(row["image"])
+    assert {k: len(v) for k, v in by_scene.items()} == {"outliers": 3, "scene0": 4, "scene1": 4}
+    assert sorted(by_scene["outliers"]) == sorted(data.outliers)
+    assert data.labels == {r["image"]: r["scene"] for r in labels}
+    for row in labels:
+        if row["scene"] != "outliers":
+            R, t = _floats(row["rotation_matrix"]).reshape(3, 3), _floats(row["translation_vector"])
+            np.testing.assert_array_equal(R, data.scenes[row["scene"]].R[row["image"]])
+            np.testing.assert_array_equal(t, data.scenes[row["scene"]].t[row["image"]])
+    columns, thresholds = _read_csv(tmp_path / "one" / "train" / "train_thresholds.csv")
+    assert columns == ["dataset", "scene", "thresholds"]
+    assert [r["scene"] for r in thresholds] == ["scene0", "scene1"]
+    for row in thresholds:
+        radius = data.scenes[row["scene"]].rig_radius
+        np.testing.assert_allclose(_floats(row["thresholds"]), radius * np.array([0.0025, 0.005, 0.01, 0.02, 0.05, 0.1]),
+                                   rtol=1e-5)
+    columns, sample = _read_csv(tmp_path / "one" / "sample_submission.csv")
+    assert columns == ["image_id", "dataset", "scene", "image", "rotation_matrix", "translation_vector"]
+    assert sorted(r["image"] for r in sample) == names and {r["scene"] for r in sample} == {"cluster0"}
+    # Different scenes do not share textures: their images differ everywhere on the surfaces.
+    first = [cv2.imread(str(folder / data.scenes[s].names[0])).astype(np.int16) for s in ("scene0", "scene1")]
+    assert np.mean(np.abs(first[0] - first[1])) > 20
+
+    # The project's evaluator reads the files; the labels themselves score 1.
+    scores = tmp_path / "scores.json"
+    train = tmp_path / "one" / "train"
+    assert pipeline_main(["evaluate", "--labels", str(train / "train_labels.csv"), "--thresholds",
+                          str(train / "train_thresholds.csv"), "--submission", str(train / "train_labels.csv"),
+                          "--metric", "imc2025", "--json", str(scores)]) == 0
+    assert json.loads(scores.read_text())["mean"] == pytest.approx(1.0)
+
+    # Deterministic: the command line with the same options writes byte-identical files.
+    assert pipeline_main(["synth", "--imc2025", "--out", str(tmp_path / "two"), "--scenes", "2", "--distractors", "3",
+                          "--images", "4", "--size", "160x120", "--seed", "3", "--sample-submission"]) == 0
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    assert files(tmp_path / "two") == files(tmp_path / "one")
+    other = synth.make_imc2025(tmp_path / "three", **{**options, "seed": 4})
+    assert not set(other.labels) & set(names)

@@ -102,7 +102,9 @@ def test_lightning_checkpoint_loads_and_matches(topicfm_fixtures: Path, fixture_
         },
         ckpt,
     )
-    model = load_topicfm(ckpt, "fast")
+    with pytest.raises(CheckpointMismatchError, match="allow_pickle"):
+        load_topicfm(ckpt, "fast")  # pickled objects besides tensors: refused unless asked
+    model = load_topicfm(ckpt, "fast", allow_pickle=True)
     model.conf["match"]["thr"] = fixture_runs["fast"][3].conf["match"]["thr"]
     out = _run(model, io, 100)
     assert torch.equal(out["mkpts0_f"], expected["mkpts0_f"])
@@ -154,7 +156,7 @@ def test_identical_copy_at_odd_size_matches_in_place(topicfm_fixtures: Path) -> 
         match_threshold=0.05, device="cpu",
     )
     image = _texture(1001, 733)
-    out = matcher.match(image, image.copy())
+    out = matcher.match(image, image.copy(), with_topics=True)
     kp0, kp1 = out["keypoints0"], out["keypoints1"]
     assert len(kp0) > 0 and kp0.dtype == np.float32 and out["confidence"].dtype == np.float32
     # The same coarse cell in both images, mapped back identically.
@@ -174,7 +176,7 @@ def test_keypoints_map_to_original_pixels_with_separate_scales(topicfm_fixtures:
     assert network_size(1001, 733, 160) == (160, 112)
     corners = torch.tensor([[-0.5, -0.5], [159.5, 111.5], [79.5, 55.5]])
 
-    def fake_forward(data: dict, chunk_size: int | None = None) -> dict:
+    def fake_forward(data: dict, chunk_size: int | None = None, with_topics: bool = False) -> dict:
         assert data["image0"].shape == (1, 1, 112, 160)
         probs, hw = torch.ones(1, 14 * 20, 16), torch.tensor([14, 20])
         return {
@@ -203,7 +205,9 @@ def test_image_topics_and_topic_picture(topicfm_fixtures: Path, fixture_runs: di
     assert theta.shape == (16,) and theta.dtype == np.float32
     assert abs(float(theta.sum()) - 1) < 1e-5 and np.all(theta > 0)
     np.testing.assert_array_equal(theta, matcher.image_topics(image0))
-    out = matcher.match(image0, image1)
+    with pytest.raises(ValueError, match="with_topics=True"):
+        save_topic_picture(image0, image1, matcher.match(image0, image1), tmp_path / "no.png")
+    out = matcher.match(image0, image1, with_topics=True)
     shown = save_topic_picture(image0, image1, out, tmp_path / "topics.png", max_topics=4)
     assert 0 < len(shown) <= 4
     assert all(k in out["topics0"] and k in out["topics1"] for k in shown)

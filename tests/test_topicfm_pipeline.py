@@ -6,10 +6,13 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 from pipeline.config import load_config
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
+
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 
 
 def test_topicfm_runs_every_stage_with_original_pixel_keypoints(topicfm_fixtures: Path, tmp_path: Path) -> None:

@@ -6,10 +6,18 @@ ORIGINAL image with separate x/y factors sx = W_orig / W_net, sy = H_orig / H_ne
 pixel-centre convention x_orig = (x_net + 0.5) * sx - 0.5 (the same as the SIFT matcher), so a
 pixel centre maps to a pixel centre. ``max_size=None`` feeds the image as is (sides must then be
 multiples of 16).
+
+Precision (``precision``): ``fp32``; ``bf16`` (autocast: convolutions and matrix products in
+bfloat16, normalisations, the residual stream of the transformer and the coarse matching in
+float32); ``auto``: fp16 autocast on CUDA when ``fp16`` is true (fp32 when false), bf16 on a CPU
+whose /proc/cpuinfo flags report AMX (``amx_bf16``) or AVX-512 BF16 (``avx512_bf16``), fp32
+otherwise. The model is prepared for inference once loaded (BatchNorm folded into the convolutions,
+channels_last backbone; fp32 outputs equal the raw network's to float rounding).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 from pathlib import Path
@@ -20,13 +28,41 @@ import numpy as np
 import torch
 
 from pipeline.images import to_gray
-from pipeline.topicfm.model import TopicFM, default_conf as model_default_conf
+from pipeline.topicfm.model import TopicFM
+from pipeline.topicfm.model import default_conf as model_default_conf
 from pipeline.topicfm.topic_transformer import image_topic_distribution
 from pipeline.topicfm.weights import RELEASE_HINT, load_topicfm
 
 logger = logging.getLogger(__name__)
 
 DIVISOR = 16
+PRECISIONS = ("fp32", "bf16", "auto")
+_AUTOCAST_DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_bf16() -> bool:
+    """Whether this CPU does bfloat16 matrix arithmetic natively (AMX or AVX-512 BF16, /proc/cpuinfo flags)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    return bool(flags & {"amx_bf16", "avx512_bf16"})
+    except OSError:
+        pass
+    return False
+
+
+def resolve_precision(precision: str, device: torch.device, fp16: bool) -> str:
+    """The precision actually run ('fp32', 'bf16' or 'fp16') for a ``precision`` setting on ``device``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"TopicFM precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "fp16" if fp16 else "fp32"
+    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
 default_conf: dict[str, Any] = {
     "weights": None,  # path to topicfm_fast.ckpt / topicfm_plus.ckpt (.ckpt, .pt or .safetensors)
@@ -34,9 +70,11 @@ default_conf: dict[str, Any] = {
     "max_size": 1472,  # longest side fed to the network (None: image as is, sides % 16 == 0)
     "match_threshold": 0.25,  # coarse dual-softmax threshold (the authors' test setting)
     "device": "auto",  # auto | cpu | cuda
-    "fp16": True,  # fp16 autocast on CUDA; ignored on CPU (fp32)
+    "fp16": True,  # with precision "auto": fp16 autocast on CUDA (false: fp32 there); ignored on CPU
+    "precision": "auto",  # fp32 | bf16 | auto (see the module docstring); part of the signature
     "random_init": False,  # allow weights=None: random weights at the published widths (benchmarks)
     "chunk_size": 1024,  # rows per chunk of the memory-efficient coarse matching (no effect on output)
+    "allow_pickle": False,  # accept checkpoints that pickle Python objects (unpickling runs code: trusted files only)
 }
 
 
@@ -85,10 +123,11 @@ class TopicFMMatcher:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
-        self.model = self._build_model().to(self.device)
+        self.precision = resolve_precision(str(self.conf["precision"]), self.device, bool(self.conf["fp16"]))
+        self.model = self._build_model().to(self.device).prepare_for_inference()
         self._weights_digest = file_sha1(self.conf["weights"]) if self.conf["weights"] is not None else None
         self.model.conf["match"]["thr"] = float(self.conf["match_threshold"])
-        self.fp16 = bool(self.conf["fp16"]) and self.device.type == "cuda"
+        self.fp16 = self.precision == "fp16"
 
     def _build_model(self) -> TopicFM:
         """Load the checkpoint, or build random published-width weights when explicitly allowed."""
@@ -100,7 +139,7 @@ class TopicFMMatcher:
             with torch.random.fork_rng(devices=[]):  # deterministic, global RNG state untouched
                 torch.manual_seed(0)
                 return TopicFM(model_default_conf(self.conf["variant"])).eval()
-        return load_topicfm(weights, self.conf["variant"])
+        return load_topicfm(weights, self.conf["variant"], allow_pickle=bool(self.conf["allow_pickle"]))
 
     def signature(self) -> dict:
         """Every setting that changes the output (the cache key of the matches file)."""
@@ -110,7 +149,7 @@ class TopicFMMatcher:
             "max_size": self.conf["max_size"],
             "match_threshold": float(self.conf["match_threshold"]),
             "border_rm": self.model.conf["match"]["border_rm"],
-            "precision": "fp16" if self.fp16 else "fp32",
+            "precision": self.precision,  # the resolved one: fp32 | bf16 | fp16
             "device": self.device.type,
             "widths": {k: self.model.conf[k] for k in ("fpn", "coarse", "fine")},
         }
@@ -136,31 +175,45 @@ class TopicFMMatcher:
         return tensor, w / nw, h / nh
 
     def _autocast(self) -> torch.autocast:
-        """fp16 autocast on CUDA when enabled, a disabled autocast otherwise."""
-        return torch.autocast(self.device.type, dtype=torch.float16, enabled=self.fp16)
+        """Autocast in the resolved precision (bf16 or fp16), a disabled autocast for fp32."""
+        dtype = _AUTOCAST_DTYPES.get(self.precision, torch.float32)
+        return torch.autocast(self.device.type, dtype=dtype, enabled=self.precision != "fp32")
 
-    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
-        """Match two images; keypoints in original pixels, topic maps per coarse cell of the network input."""
+    def match(self, image0: np.ndarray, image1: np.ndarray, with_topics: bool = False) -> dict[str, np.ndarray]:
+        """Match two images; keypoints in original pixels.
+
+        ``with_topics`` adds the per-cell argmax topic maps of the network input (``topics0``,
+        ``topics1``) and this pair's image-level topic distributions (``topic_theta0``,
+        ``topic_theta1``), e.g. for :func:`pipeline.topicfm.topic_picture.save_topic_picture`;
+        TopicFM-fast does not compute them otherwise.
+        """
         t0, sx0, sy0 = self._prepare(image0)
         t1, sx1, sy1 = self._prepare(image1)
         with torch.inference_mode(), self._autocast():
-            out = self.model({"image0": t0, "image1": t1}, chunk_size=int(self.conf["chunk_size"]))
-        kp0, kp1 = to_original(out["mkpts0_f"], sx0, sy0), to_original(out["mkpts1_f"], sx1, sy1)
-        hw0, hw1 = out["hw0_c"].tolist(), out["hw1_c"].tolist()
-        prob0, prob1 = out["topic_probs0"].float(), out["topic_probs1"].float()
-        return {
-            "keypoints0": kp0,
-            "keypoints1": kp1,
+            out = self.model(
+                {"image0": t0, "image1": t1}, chunk_size=int(self.conf["chunk_size"]), with_topics=with_topics
+            )
+        result = {
+            "keypoints0": to_original(out["mkpts0_f"], sx0, sy0),
+            "keypoints1": to_original(out["mkpts1_f"], sx1, sy1),
             # Coarse-cell positions of the same matches, before the fine refinement.
             "coarse_keypoints0": to_original(out["mkpts0_c"], sx0, sy0),
             "coarse_keypoints1": to_original(out["mkpts1_c"], sx1, sy1),
             "confidence": out["mconf"].float().cpu().numpy().astype(np.float32),
-            "topics0": prob0[0].argmax(-1).reshape(hw0).cpu().numpy().astype(np.int32),
-            "topics1": prob1[0].argmax(-1).reshape(hw1).cpu().numpy().astype(np.int32),
-            # Image-level topic distributions of this pair (context pooled over both images).
-            "topic_theta0": image_topic_distribution(prob0)[0].cpu().numpy().astype(np.float32),
-            "topic_theta1": image_topic_distribution(prob1)[0].cpu().numpy().astype(np.float32),
         }
+        if with_topics:
+            hw0, hw1 = out["hw0_c"].tolist(), out["hw1_c"].tolist()
+            prob0, prob1 = out["topic_probs0"].float(), out["topic_probs1"].float()
+            result.update(
+                {
+                    "topics0": prob0[0].argmax(-1).reshape(hw0).cpu().numpy().astype(np.int32),
+                    "topics1": prob1[0].argmax(-1).reshape(hw1).cpu().numpy().astype(np.int32),
+                    # Image-level topic distributions of this pair (context pooled over both images).
+                    "topic_theta0": image_topic_distribution(prob0)[0].cpu().numpy().astype(np.float32),
+                    "topic_theta1": image_topic_distribution(prob1)[0].cpu().numpy().astype(np.float32),
+                }
+            )
+        return result
 
     def image_topics(self, image: np.ndarray) -> np.ndarray:
         """Image-level topic distribution theta (n_topics,) from one backbone + context-pooling pass.

@@ -116,8 +116,15 @@ def register_by_horn(pred_centres: np.ndarray, gt_centres: np.ndarray, threshold
     th2 = np.asarray(thresholds, dtype=np.float64).reshape(-1) ** 2
     valid = np.all(np.isfinite(pred), axis=1)
     pred, gt = pred[valid], gt[valid]
-    if len(pred):  # centre both sets: the registration is translation-equivariant, the moments get exact
-        pred, gt = pred - pred.mean(axis=0), gt - gt.mean(axis=0)
+    if len(pred):  # centre both sets: the registration is translation-equivariant, the moments get exact;
+        # the median, so that one absurdly far centre (which just fails to register) cannot swamp the others
+        pred, gt = pred - np.median(pred, axis=0), gt - np.median(gt, axis=0)
+    with np.errstate(over="ignore"):
+        near = np.isfinite(np.sum(pred * pred, axis=1)) & np.isfinite(np.sum(gt * gt, axis=1))
+    if not near.all():  # a centre too far to square would turn the moments into NaN: it cannot register
+        best_err = np.full((len(pred), len(th2)), np.inf)
+        best_err[near] = register_by_horn(pred[near], gt[near], thresholds)
+        return best_err
     n, k = len(pred), len(th2)
     best_count = np.zeros(k, dtype=np.int64)
     best_sum = np.full(k, np.inf)

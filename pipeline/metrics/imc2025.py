@@ -6,6 +6,13 @@ clusterness (precision) is ``sum overlap / sum |assigned cluster|``; the mAA (re
 registered cameras over all GT scenes (thresholds after the first ``skip_top_thresholds``);
 the dataset score is their harmonic mean. Images in the GT or user scene ``outliers`` are
 never scored, and user ``outliers`` never enter the clusterness denominator.
+
+Corner case kept from the original: the mAA denominator sums each GT scene's size as read from
+the association table, which is 0 when the scene's best cluster is the user ``outliers`` column
+(a scene none of whose images is in a real cluster, with ``outliers`` the first cluster in the
+file), while its ``3`` minimal cameras are still subtracted; the official mAA (``maa``) can
+then exceed 1. ``maa_kept`` is the same numerator over the denominator with every GT scene's
+size kept, always in [0, 1].
 """
 
 from __future__ import annotations
@@ -25,13 +32,18 @@ SKIP_TOP_THRESHOLDS = 2
 
 @dataclass(frozen=True)
 class DatasetScore:
-    """Result for one dataset: fused score, its mAA and clusterness parts, per-GT-scene details."""
+    """Result for one dataset: fused score, its mAA and clusterness parts, per-GT-scene details.
+
+    ``maa`` is the official mAA; ``maa_kept`` the mAA with every GT scene's size kept in the
+    denominator (they differ only in the corner case of the module docstring).
+    """
 
     score: float
     maa: float
     clusterness: float
     scene_maa: dict[str, float] = field(default_factory=dict)
     scene_cluster: dict[str, str] = field(default_factory=dict)
+    maa_kept: float = float("nan")
 
 
 def fuse_score(maa: float, clusterness: float, combo_mode: str = "harmonic") -> float:
@@ -102,7 +114,7 @@ def score_dataset(
             gt_size[i, j] = in_scene.sum()
             cluster_size[i, j] = np.sum(user_clusters == cluster)
 
-    numerator, n_gt, scored_overlap, scored_size = 0.0, 0.0, 0.0, 0.0
+    numerator, n_gt, n_gt_kept, scored_overlap, scored_size = 0.0, 0.0, 0.0, 0.0, 0.0
     scene_maa: dict[str, float] = {}
     scene_cluster: dict[str, str] = {}
     kept = 0
@@ -115,7 +127,8 @@ def score_dataset(
         scene_cluster[scene] = clusters[j]
         scored_overlap += overlap[i, j]
         scored_size += cluster_size[i, j]
-        n_gt += gt_size[i, j]
+        n_gt += gt_size[i, j]  # 0 when the best cluster is the user outliers column (see the module docstring)
+        n_gt_kept += np.sum(gt_scenes == scene)
         if (i, j) in errors:
             ths = np.asarray(thresholds[scene], dtype=np.float64).reshape(-1)
             ok = errors[i, j][:, skip_top_thresholds:] < ths[None, skip_top_thresholds:]
@@ -124,4 +137,7 @@ def score_dataset(
     n_used = (n_thresholds.pop() - skip_top_thresholds) if n_thresholds else 0
     denominator = max(0.0, n_used * (n_gt - kept * MIN_CAMERAS))
     maa = 0.0 if denominator == 0 else float(numerator / denominator)
-    return DatasetScore(fuse_score(maa, clusterness, combo_mode), maa, clusterness, scene_maa, scene_cluster)
+    denominator_kept = max(0.0, n_used * (n_gt_kept - kept * MIN_CAMERAS))
+    maa_kept = 0.0 if denominator_kept == 0 else float(numerator / denominator_kept)
+    return DatasetScore(fuse_score(maa, clusterness, combo_mode), maa, clusterness, scene_maa, scene_cluster,
+                        maa_kept)

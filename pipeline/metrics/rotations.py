@@ -75,3 +75,23 @@ def translation_error(dT_gt: np.ndarray, dT: np.ndarray, scale: float = 1.0) -> 
 def camera_centres(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Camera centres ``c = -R^T t`` of world-to-camera poses (..., 3, 3), (..., 3)."""
     return -(np.swapaxes(np.asarray(R, dtype=np.float64), -1, -2) @ np.asarray(t, dtype=np.float64)[..., None])[..., 0]
+
+
+ROTATION_TOLERANCE = 1e-3
+"""Largest ``||R R^T - I||`` (Frobenius) for a matrix to count as a rotation (``pose_problems``)."""
+
+
+def pose_problems(R: np.ndarray, t: np.ndarray, tolerance: float = ROTATION_TOLERANCE) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (...,) of poses that are not usable: ``(non_finite, not_rotation)``, never both.
+
+    ``non_finite``: a NaN or infinite entry in ``R`` (..., 3, 3) or ``t`` (..., 3). ``not_rotation``:
+    finite, but ``||R R^T - I||_F > tolerance`` or ``det(R) < 0`` (a reflection).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    non_finite = ~(np.all(np.isfinite(R), axis=(-2, -1)) & np.all(np.isfinite(t), axis=-1))
+    safe = np.where(non_finite[..., None, None], np.eye(3), R)
+    with np.errstate(over="ignore", invalid="ignore"):
+        off = np.linalg.norm(safe @ np.swapaxes(safe, -1, -2) - np.eye(3), axis=(-2, -1))
+        not_rotation = ~non_finite & ~((off <= tolerance) & (np.linalg.det(safe) > 0))
+    return non_finite, not_rotation

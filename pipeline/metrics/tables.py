@@ -10,6 +10,8 @@ submission's scene is a cluster label) only the split and dataset components are
 
 from __future__ import annotations
 
+import csv
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,19 +64,73 @@ def image_key(path: str, dataset: str, scene: str | None = None) -> str:
     return "/".join(parts)
 
 
-def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str]:
-    """All cells as strings, and the name to use in error messages."""
-    if isinstance(source, pd.DataFrame):
-        return source.astype(str).reset_index(drop=True), f"<{what} DataFrame>"
-    path = Path(source)
-    if not path.is_file():
+def _one_line(text: object) -> str:
+    """``text`` with every run of whitespace (newlines included) collapsed to one space."""
+    return " ".join(str(text).split())
+
+
+def _read_text(path: Path, what: str) -> str:
+    """The file's text (UTF-8, optional BOM), refusing a missing, unreadable, empty or non-UTF-8 file."""
+    if not path.exists():
         raise TableError(f"{what} file {path} does not exist")
+    if not path.is_file():
+        raise TableError(f"{what} file {path} is not a regular file")
     try:
-        frame = pd.read_csv(path, dtype=str, keep_default_na=False)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TableError(f"{path}: not a readable CSV file ({exc})") from exc
-    frame.columns = [str(c).strip() for c in frame.columns]
-    return frame, str(path)
+        data = path.read_bytes()
+    except OSError as exc:
+        raise TableError(f"{path}: cannot be read ({_one_line(exc.strerror or exc)})") from exc
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise TableError(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start}); "
+                         f"save the CSV as UTF-8") from exc
+    if not text.strip():
+        raise TableError(f"{path}: the file is empty (expected a CSV header line)")
+    if "\x00" in text:
+        raise TableError(f"{path}: not a text CSV file (it contains NUL bytes)")
+    return text
+
+
+def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.ndarray]:
+    """All cells as strings, the name to use in error messages and each row's 1-based line number.
+
+    Blank lines are skipped; a row with more or fewer fields than the header, or a header that
+    names a column twice, is an error naming the line.
+    """
+    if isinstance(source, pd.DataFrame):
+        frame = source.astype(str).reset_index(drop=True)
+        frame.columns = [str(c).strip() for c in frame.columns]
+        return frame, f"<{what} DataFrame>", np.arange(len(frame)) + 2
+    path = Path(source)
+    name = str(path)
+    text = _read_text(path, what)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header: list[str] | None = None
+    header_line = 1
+    rows: list[list[str]] = []
+    lines: list[int] = []
+    try:
+        start = 1
+        for record in reader:
+            line, start = start, reader.line_num + 1
+            if not record or (len(record) == 1 and not record[0].strip()):  # a blank line
+                continue
+            if header is None:
+                header, header_line = [cell.strip() for cell in record], line
+                seen = {c for c in header if header.count(c) > 1}
+                if seen:
+                    raise TableError(f"{name}, line {line}: the header names column(s) "
+                                     f"{', '.join(map(repr, sorted(seen)))} more than once")
+                continue
+            if len(record) != len(header):
+                raise TableError(f"{name}, line {line}: {len(record)} field(s) but the header (line {header_line}) has "
+                                 f"{len(header)} ({', '.join(map(repr, header))})")
+            rows.append(record)
+            lines.append(line)
+    except csv.Error as exc:
+        raise TableError(f"{name}, line {reader.line_num}: not a readable CSV file ({_one_line(exc)})") from exc
+    assert header is not None  # the text is not blank
+    return pd.DataFrame(rows, columns=header, dtype=str), name, np.asarray(lines, dtype=np.int64)
 
 
 def _require(frame: pd.DataFrame, name: str, columns: tuple[str, ...]) -> None:
@@ -91,7 +147,7 @@ def parse_numbers(text: str, count: int | None, name: str, line: int, column: st
     try:
         values = np.array([float(f) for f in fields], dtype=np.float64)
     except ValueError:
-        raise TableError(f"{name}, line {line}, column {column!r}: {text!r} is not a ';'-separated list of numbers")
+        raise TableError(f"{name}, line {line}, column {column!r}: {text!r} is not a ';'-separated list of numbers") from None
     if count is not None and len(values) != count:
         raise TableError(f"{name}, line {line}, column {column!r}: expected {count} ';'-separated numbers, "
                          f"got {len(values)} in {text!r}")
@@ -100,13 +156,12 @@ def parse_numbers(text: str, count: int | None, name: str, line: int, column: st
 
 def read_poses(source: TableSource, what: str = "submission") -> PoseTable:
     """Read a labels or submission table (any IMC 2023-2025 layout) into a ``PoseTable``."""
-    frame, name = _read_csv(source, what)
+    frame, name, lines = _read_csv(source, what)
     image_column = next((c for c in IMAGE_COLUMNS if c in frame.columns), None)
     if image_column is None:
         raise TableError(f"{name}: missing an image column (one of {', '.join(map(repr, IMAGE_COLUMNS))}; "
                          f"found: {', '.join(repr(c) for c in frame.columns)})")
     _require(frame, name, ("dataset", "scene", "rotation_matrix", "translation_vector"))
-    lines = np.arange(len(frame)) + 2
     R = np.empty((len(frame), 3, 3))
     t = np.empty((len(frame), 3))
     for row, (rot, trans, line) in enumerate(zip(frame["rotation_matrix"], frame["translation_vector"], lines)):
@@ -118,7 +173,7 @@ def read_poses(source: TableSource, what: str = "submission") -> PoseTable:
 
 def read_thresholds(source: TableSource) -> tuple[dict[tuple[str, str], SceneThresholds], str]:
     """Read per-scene thresholds (IMC2023 rotation/translation lists and/or IMC2024/25 ``thresholds``)."""
-    frame, name = _read_csv(source, "thresholds")
+    frame, name, lines = _read_csv(source, "thresholds")
     _require(frame, name, ("dataset", "scene"))
     has_centre = "thresholds" in frame.columns
     has_pair = "rotation_thresholds_deg" in frame.columns or "translation_thresholds_m" in frame.columns
@@ -128,8 +183,7 @@ def read_thresholds(source: TableSource) -> tuple[dict[tuple[str, str], SceneThr
         raise TableError(f"{name}: needs the column 'thresholds' (IMC2024/2025) or 'rotation_thresholds_deg' and "
                          f"'translation_thresholds_m' (IMC2023); found: {', '.join(repr(c) for c in frame.columns)}")
     out: dict[tuple[str, str], SceneThresholds] = {}
-    for row, record in enumerate(frame.to_dict("records")):
-        line = row + 2
+    for line, record in zip(lines.tolist(), frame.to_dict("records")):
         key = (record["dataset"], record["scene"])
         if key in out:
             raise TableError(f"{name}, line {line}: scene {key[0]}/{key[1]} is listed twice")
@@ -150,13 +204,13 @@ PAIR_MATRIX_SHAPES: dict[str, tuple[int, ...]] = {
 
 def read_pairs(source: TableSource) -> list[dict[str, object]]:
     """Read a two-view GT table (image0, image1 and any of ``PAIR_MATRIX_SHAPES``) into one dict per pair."""
-    frame, name = _read_csv(source, "pairs")
+    frame, name, lines = _read_csv(source, "pairs")
     _require(frame, name, ("image0", "image1"))
     pairs = []
-    for row, record in enumerate(frame.to_dict("records")):
+    for line, record in zip(lines.tolist(), frame.to_dict("records")):
         pair: dict[str, object] = dict(record)
         for column, shape in PAIR_MATRIX_SHAPES.items():
             if column in record:
-                pair[column] = parse_numbers(record[column], int(np.prod(shape)), name, row + 2, column).reshape(shape)
+                pair[column] = parse_numbers(record[column], int(np.prod(shape)), name, line, column).reshape(shape)
         pairs.append(pair)
     return pairs

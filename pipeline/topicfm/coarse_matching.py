@@ -89,6 +89,22 @@ def _chunk_logsumexp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch.Tensor,
     return row_max, row_lse, col_lse
 
 
+def _chunk_logsumexp_one_exp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_chunk_logsumexp` with one exponential pass instead of two.
+
+    E = exp(s - m_row) gives the row sums; the column sums are w^T E with w_i = exp(m_i - M),
+    M the chunk maximum (a vector-matrix product instead of a column max and a second exp pass).
+    Exact up to float rounding as long as no value in the chunk lies more than ~87 below M
+    (float32 exp underflow): the caller guarantees |s| < 40 from the feature norms.
+    """
+    row_max = s.amax(dim=1)
+    torch.sub(s, row_max[:, None], out=work).exp_()
+    row_lse = work.sum(dim=1).log_().add_(row_max)
+    top = row_max.max()
+    col_lse = torch.mv(work.transpose(0, 1), (row_max - top).exp_()).log_().add_(top)
+    return row_max, row_lse, col_lse
+
+
 def chunked_mutual_matches(
     feat0: torch.Tensor,
     feat1: torch.Tensor,
@@ -107,10 +123,13 @@ def chunked_mutual_matches(
     * Rows with exp(m_i - lse_row_i) <= thr are skipped: P_c[i, j] <= softmax_j(s)[i, j] <= that
       bound, so such a row holds no match, and since any accepted match has P_c > thr, a skipped
       row can never be the column maximum that would have vetoed it.
-    * Pass 2, on the remaining rows: A = 2 s_ij - lse_col_j (one addmm; 2 / sqrt(C) is a power of
-      two for the published widths, so the scaling is exact), row argmax of A = row argmax of P_c;
-      then log P_c = A - lse_row_i and its column maxima (the mutual nearest neighbour test). The
-      confidence of a match is exp(log P_c) from the same matrix.
+    * Pass 1 takes one exp pass per chunk (column sums as a vector-matrix product, see
+      :func:`_chunk_logsumexp_one_exp`) when the feature norms bound |s| below 40, else two.
+    * Pass 2, on the remaining rows: log P_c = 2 s_ij - lse_row_i - lse_col_j as one addmm (the
+      row term folded in as an extra feature column; 2 / sqrt(C) is a power of two for the
+      published widths, so the scaling is exact); its row argmax and column maxima (the mutual
+      nearest neighbour test) need no further pass. The confidence of a match is exp(log P_c)
+      from the same matrix.
     """
     with torch.autocast(feat0.device.type, enabled=False):
         return _chunked_mutual_matches(feat0.float(), feat1.float(), thr, border, hw0, hw1, chunk)
@@ -136,14 +155,19 @@ def _chunked_mutual_matches(
     lse_row = torch.empty(n0, device=device)
     row_max = torch.empty(n0, device=device)
     lse_col = torch.full((n1,), -float("inf"), device=device)
+    # |s_ij| <= |f_i| |f_j| / sqrt(C): below 40 no exp in a chunk can underflow with one shared shift.
+    bound = float(feat0.norm(dim=1).max() * feat1.norm(dim=1).max()) / feat0.shape[-1] ** 0.5 if n0 and n1 else 0.0
+    chunk_lse = _chunk_logsumexp_one_exp if bound < 40 else _chunk_logsumexp
     for start in range(0, n0, chunk):  # pass 1: row and column log-sum-exp, row maxima
         rows = slice(start, start + chunk)
         r = scaled0[rows].shape[0]
         s = torch.mm(scaled0[rows], right, out=sim_buf[:r])
-        row_max[rows], lse_row[rows], chunk_col = _chunk_logsumexp(s, work_buf[:r])
+        row_max[rows], lse_row[rows], chunk_col = chunk_lse(s, work_buf[:r])
         lse_col = torch.logaddexp(lse_col, chunk_col)
     live = (torch.exp(row_max - lse_row) > thr).nonzero(as_tuple=True)[0]
-    left = feat0[live] * (2 / feat0.shape[-1] ** 0.5)
+    # log P_c = 2 s_ij - lse_row_i - lse_col_j in one product: [2 f_i / sqrt(C), -lse_row_i] . [f_j, 1].
+    left = torch.cat([feat0[live] * (2 / feat0.shape[-1] ** 0.5), -lse_row[live, None]], dim=1)
+    right = torch.cat([right, right.new_ones(1, n1)], dim=0)
     bias = -lse_col[None, :]
     j_best = torch.empty(live.numel(), dtype=torch.long, device=device)
     log_conf = torch.empty(live.numel(), device=device)
@@ -153,10 +177,7 @@ def _chunked_mutual_matches(
         rows = slice(start, start + chunk)
         r = left[rows].shape[0]
         log_p = torch.addmm(bias, left[rows], right, out=sim_buf[:r])
-        best, j_best[rows] = log_p.max(dim=1)
-        lse = lse_row[live[rows]]
-        log_conf[rows] = best - lse
-        log_p -= lse[:, None]
+        log_conf[rows], j_best[rows] = log_p.max(dim=1)
         chunk_best, chunk_arg = log_p.max(dim=0)
         better = chunk_best > col_best  # strict: the first (lowest) row wins ties, like argmax
         col_best = torch.where(better, chunk_best, col_best)

@@ -56,20 +56,36 @@ class FineNetwork(nn.Module):
         return win0, win1, self.detector(win0).squeeze(-1)
 
 
+def _window_coords(ids: torch.Tensor, coarse_w: int, stride: int, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fine-map rows and columns (M, W, 1), (M, 1, W) of the W x W windows centred on coarse cells ``ids``."""
+    r = window // 2
+    cx, cy = ids % coarse_w, torch.div(ids, coarse_w, rounding_mode="floor")
+    offsets = torch.arange(window, device=ids.device) - r
+    ys = (cy * stride)[:, None, None] + offsets[None, :, None]
+    xs = (cx * stride)[:, None, None] + offsets[None, None, :]
+    return ys, xs
+
+
 def crop_windows(feat: torch.Tensor, ids: torch.Tensor, coarse_w: int, stride: int, window: int) -> torch.Tensor:
     """W x W fine-map windows centred on coarse cells ``ids``; (M, W*W, C), row-major inside a window.
 
-    Equal to the authors' ``F.unfold(feat, W, stride=stride, padding=W // 2)[..., ids]`` but only
-    for the selected cells. ``feat``: (C, Hf, Wf) fine map of one image.
+    Equal to the authors' ``F.unfold(feat, W, stride=stride, padding=W // 2)[..., ids]`` (pixels off
+    the map are zero) but only for the selected cells: a gather of M * W * W channel vectors, no
+    padded copy of the map. ``feat``: (C, Hf, Wf) fine map of one image (any memory format).
     """
-    r = window // 2
-    padded = F.pad(feat, (r, r, r, r))
-    cx, cy = ids % coarse_w, torch.div(ids, coarse_w, rounding_mode="floor")
-    offsets = torch.arange(window, device=feat.device)
-    ys = (cy * stride)[:, None, None] + offsets[None, :, None]  # padded coords: top-left of window
-    xs = (cx * stride)[:, None, None] + offsets[None, None, :]
-    win = padded[:, ys, xs]  # (C, M, W, W)
-    return win.permute(1, 2, 3, 0).reshape(ids.shape[0], window * window, feat.shape[0])
+    c, h, w = feat.shape
+    ys, xs = _window_coords(ids, coarse_w, stride, window)
+    inside = ((ys >= 0) & (ys < h) & (xs >= 0) & (xs < w))[..., None]
+    win = feat.permute(1, 2, 0)[ys.clamp(0, h - 1), xs.clamp(0, w - 1)]  # (M, W, W, C)
+    win = win * inside.to(win.dtype)
+    return win.reshape(ids.shape[0], window * window, c)
+
+
+def windows_from_padded(padded: torch.Tensor, ids: torch.Tensor, coarse_w: int, stride: int, window: int, pad: int) -> torch.Tensor:
+    """:func:`crop_windows` from a zero-framed (Hf + 2 pad, Wf + 2 pad, C) channels-last map (pad >= W // 2)."""
+    ys, xs = _window_coords(ids, coarse_w, stride, window)
+    win = padded[ys + pad, xs + pad]
+    return win.reshape(ids.shape[0], window * window, padded.shape[-1])
 
 
 def window_grid(window: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:

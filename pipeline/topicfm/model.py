@@ -15,7 +15,7 @@ from pipeline.topicfm.coarse_matching import (
     dual_softmax_matrix,
     matches_from_matrix,
 )
-from pipeline.topicfm.fine_matching import FineNetwork, crop_windows, refine
+from pipeline.topicfm.fine_matching import FineNetwork, crop_windows, refine, windows_from_padded
 from pipeline.topicfm.topic_transformer import TopicFormer, image_topic_distribution
 
 VARIANTS = ("fast", "plus")
@@ -49,7 +49,13 @@ def default_conf(variant: str) -> dict[str, Any]:
 
 
 class TopicFM(nn.Module):
-    """TopicFM matcher network; ``forward`` takes and returns dicts of tensors (batch size 1)."""
+    """TopicFM matcher network; ``forward`` takes and returns dicts of tensors (batch size 1).
+
+    ``sparse_fine_max_share``: the 1/2 fine map is computed only on the tiles that the windows of
+    the coarse matches touch when they are at most this share of all tiles (the whole map
+    otherwise, where tiling would cost more; 0 always computes the whole map). Either way the
+    fine features agree to float rounding, and with no match no fine map is computed at all.
+    """
 
     def __init__(self, conf: dict[str, Any]) -> None:
         super().__init__()
@@ -67,12 +73,27 @@ class TopicFM(nn.Module):
         )
         f = self.conf["fine"]
         self.fine_net = FineNetwork(f["d_model"], f["window"] ** 2, f["n_mlp_mixer_blocks"])
+        self.sparse_fine_max_share = 0.7
+
+    def prepare_for_inference(self, fuse: bool = True, channels_last: bool = True) -> TopicFM:
+        """Eval mode, BatchNorm folded into the convolutions, channels_last backbone; returns self.
+
+        Call after loading the weights (the state dict and its strict loading are unchanged; loading
+        new weights drops the folded ones). fp32 outputs equal the unprepared model's to rounding.
+        """
+        self.eval()
+        if channels_last:
+            self.backbone.set_channels_last()
+        if fuse:
+            self.backbone.fuse()
+        return self
 
     def forward(
         self,
         data: dict[str, torch.Tensor],
         chunk_size: int | None = 1024,
         return_conf_matrix: bool = False,
+        with_topics: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Match ``data['image0']`` and ``data['image1']`` ((1, 1, H, W), gray in [0, 1], sides % 16 == 0).
 
@@ -80,20 +101,23 @@ class TopicFM(nn.Module):
         the full dual-softmax matrix (the authors' way). ``return_conf_matrix`` adds
         ``conf_matrix`` (1, L, S) (computed in full: only for small inputs).
         Returns ``mkpts0_c``/``mkpts1_c``, ``mkpts0_f``/``mkpts1_f`` ((M, 2) network-input
-        pixels, x first), ``mconf`` (M,), ``i_ids``/``j_ids`` (coarse cell indices),
-        ``topic_probs0``/``topic_probs1`` ((1, L, K) per-cell topic distributions), ``hw0_c``/``hw1_c``.
+        pixels, x first), ``mconf`` (M,), ``i_ids``/``j_ids`` (coarse cell indices), ``hw0_c``/``hw1_c``
+        and, with ``with_topics``, ``topic_probs0``/``topic_probs1`` ((1, L, K) per-cell topic
+        distributions; TopicFM-fast does not need them to match, so without it they are not computed).
         """
         image0, image1 = data["image0"], data["image1"]
         if image0.shape[0] != 1 or image1.shape[0] != 1:
             raise ValueError("TopicFM forward takes one image pair (batch size 1)")
         # One image at a time: identical results (BatchNorm in eval mode) and half the peak memory.
-        coarse0, fine0 = self.backbone(image0)
-        coarse1, fine1 = self.backbone(image1)
+        # Only the coarse part now; the fine map waits for the matches.
+        coarse0, pyramid0 = self.backbone.encode(image0)
+        coarse1, pyramid1 = self.backbone.encode(image1)
         hw0_c, hw1_c = tuple(coarse0.shape[2:]), tuple(coarse1.shape[2:])
-        feat0 = coarse0.flatten(2).transpose(1, 2)
-        feat1 = coarse1.flatten(2).transpose(1, 2)
+        # float32 residual stream in the transformer whatever the autocast precision (cheap at 1/8).
+        feat0 = coarse0.flatten(2).transpose(1, 2).float()
+        feat1 = coarse1.flatten(2).transpose(1, 2).float()
         del coarse0, coarse1
-        feat0, feat1, prob0, prob1 = self.coarse_net(feat0, feat1)
+        feat0, feat1, prob0, prob1 = self.coarse_net(feat0, feat1, with_topics=with_topics)
 
         thr, border = self.conf["match"]["thr"], self.conf["match"]["border_rm"]
         out: dict[str, torch.Tensor] = {}
@@ -105,22 +129,25 @@ class TopicFM(nn.Module):
             i_ids, j_ids, mconf_c = matches_from_matrix(conf, thr, border, hw0_c, hw1_c)
         else:
             i_ids, j_ids, mconf_c = chunked_mutual_matches(feat0[0], feat1[0], thr, border, hw0_c, hw1_c, chunk_size)
+        del feat0, feat1
 
         scale_c = image0.shape[2] / hw0_c[0]
         mkpts0_c = cell_centres(i_ids, hw0_c, scale_c)
         mkpts1_c = cell_centres(j_ids, hw1_c, image1.shape[2] / hw1_c[0])
         window = self.conf["fine"]["window"]
-        stride = fine0.shape[2] // hw0_c[0]
-        win0 = crop_windows(fine0[0], i_ids, hw0_c[1], stride, window)
-        win1 = crop_windows(fine1[0], j_ids, hw1_c[1], stride, window)
+        fine_h0, fine_h1 = pyramid0[0].shape[2], pyramid1[0].shape[2]
         if i_ids.numel() > 0:
+            win0 = self._fine_windows(pyramid0, i_ids, hw0_c, window)
+            del pyramid0
+            win1 = self._fine_windows(pyramid1, j_ids, hw1_c, window)
+            del pyramid1
             win0, win1, score0 = self.fine_net(win0, win1)
             offset0, offset1, mconf_f = refine(win0, win1, score0, window)
         else:
             offset0 = offset1 = mkpts0_c.new_zeros(0, 2)
             mconf_f = mconf_c.new_zeros(0)
-        to_px0 = (window // 2) * image0.shape[2] / fine0.shape[2]
-        to_px1 = (window // 2) * image1.shape[2] / fine1.shape[2]
+        to_px0 = (window // 2) * image0.shape[2] / fine_h0
+        to_px1 = (window // 2) * image1.shape[2] / fine_h1
         out.update(
             {
                 "i_ids": i_ids,
@@ -130,25 +157,35 @@ class TopicFM(nn.Module):
                 "mkpts0_f": mkpts0_c + offset0.float() * to_px0,
                 "mkpts1_f": mkpts1_c + offset1.float() * to_px1,
                 "mconf": mconf_f.float() * mconf_c,
-                "topic_probs0": prob0,
-                "topic_probs1": prob1,
                 "hw0_c": torch.tensor(hw0_c),
                 "hw1_c": torch.tensor(hw1_c),
             }
         )
+        if with_topics:
+            out["topic_probs0"], out["topic_probs1"] = prob0, prob1
         return out
+
+    def _fine_windows(self, pyramid: tuple, ids: torch.Tensor, hw_c: tuple[int, int], window: int) -> torch.Tensor:
+        """(M, W*W, C) fine windows of cells ``ids``, from the needed tiles or the whole fine map."""
+        fine_hw = tuple(pyramid[0].shape[2:])
+        stride = fine_hw[0] // hw_c[0]
+        need = self.backbone.window_tiles(ids, hw_c[1], fine_hw, stride, window)
+        if need.float().mean().item() <= self.sparse_fine_max_share:
+            padded = self.backbone.fine_map_tiles(pyramid, need, pad=window // 2)
+            return windows_from_padded(padded, ids, hw_c[1], stride, window, pad=window // 2)
+        return crop_windows(self.backbone.decode_fine(pyramid)[0], ids, hw_c[1], stride, window)
 
     def image_topics(self, image: torch.Tensor) -> torch.Tensor:
         """Image-level topic distribution theta (K,) of ONE image (1, 1, H, W).
 
-        One backbone pass, context pooling of the topic tokens against this image's coarse
-        features alone, per-cell theta_i = softmax_k(<F_i, T_hat_k> / sqrt(C)), then
+        One backbone pass (coarse part only), context pooling of the topic tokens against this
+        image's coarse features alone, per-cell theta_i = softmax_k(<F_i, T_hat_k> / sqrt(C)), then
         theta = L1-normalised sum over cells (Eq. covisible_topic_selection).
         """
-        coarse, _ = self.backbone(image)
-        feat = coarse.flatten(2).transpose(1, 2)
+        coarse, _ = self.backbone.encode(image)
+        feat = coarse.flatten(2).transpose(1, 2).float()
         seeds = self.coarse_net.pool_topics(feat)
-        prob = torch.softmax(self.coarse_net.topic_logits(feat, seeds), dim=-1)
+        prob = torch.softmax(self.coarse_net.topic_logits(feat, seeds).float(), dim=-1)
         return image_topic_distribution(prob)[0]
 
 

@@ -48,12 +48,18 @@ def save_topic_picture(
 ) -> list[int]:
     """Save image0 | image1 side by side (PNG), cells of the covisible topics tinted; return those topics.
 
-    ``result`` is ``TopicFMMatcher.match(image0, image1)`` (uses ``topics0``/``topics1``, the
+    ``result`` is ``TopicFMMatcher.match(image0, image1, with_topics=True)`` (uses ``topics0``/``topics1``, the
     per-cell argmax topic maps of the network input, stretched over the original images, and
     ``topic_theta0``/``topic_theta1``, the image-level distributions). Only topics present in
     both images are drawn, the ``max_topics`` best by theta0[k] * theta1[k]; the same topic has the
     same colour in both images; other cells stay gray.
     """
+    missing = [k for k in ("topics0", "topics1", "topic_theta0", "topic_theta1") if k not in result]
+    if missing:
+        raise ValueError(
+            f"the topic picture needs {', '.join(missing)}: match with TopicFMMatcher.match(image0, image1, "
+            "with_topics=True)"
+        )
     shown = covisible_topics(result, max_topics)
     colours = topic_colours(len(result["topic_theta0"]))
     left = _tint(image0, result["topics0"], shown, colours, alpha)

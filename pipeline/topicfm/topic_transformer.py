@@ -128,14 +128,21 @@ class TopicFormer(nn.Module):
         return torch.einsum("nlc,nkc->nlk", feat, seeds / self.d_model**0.5)
 
     def forward(
-        self, feat0: torch.Tensor, feat1: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Return merged features (N, L, C), (N, S, C) and topic probabilities (N, L, K), (N, S, K)."""
+        self, feat0: torch.Tensor, feat1: torch.Tensor, with_topics: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Return merged features (N, L, C), (N, S, C) and topic probabilities (N, L, K), (N, S, K).
+
+        TopicFM-fast (n_samples == 0) needs no topic probabilities to merge: without
+        ``with_topics`` they are not computed and None is returned in their place.
+        """
         n_cells0 = feat0.shape[1]
         feat = torch.cat((feat0, feat1), dim=1)
         seeds = self.pool_topics(feat)
-        prob = F.softmax(self.topic_logits(feat, seeds), dim=-1)
-        prob0, prob1 = prob[:, :n_cells0], prob[:, n_cells0:]
+        prob0 = prob1 = None
+        if with_topics or self.n_samples > 0:
+            prob = F.softmax(self.topic_logits(feat, seeds).float(), dim=-1)
+            prob0, prob1 = prob[:, :n_cells0], prob[:, n_cells0:]
+        del feat
         if self.n_samples == 0:
             for layer in self.feat_aug:
                 feat0 = layer(feat0, seeds)

@@ -3,8 +3,8 @@
 Accepted files: the authors' released PyTorch Lightning checkpoints (``topicfm_fast.ckpt``,
 ``topicfm_plus.ckpt``: ``{"state_dict": {"matcher.<key>": tensor, ...}, "epoch": ..., ...}``), a
 bare state dict saved with torch (``.ckpt``/``.pt``/``.pth``, keys with or without ``matcher.``),
-and ``.safetensors``. Torch files are read with ``weights_only=True``, falling back to a full
-unpickling (with a warning) for checkpoints that also pickle training objects. In a Lightning
+and ``.safetensors``. Torch files are read with ``weights_only=True``; checkpoints that also pickle
+training objects need the explicit opt-in ``allow_pickle`` (``matcher.topicfm.allow_pickle``). In a Lightning
 checkpoint, entries outside ``state_dict`` (epoch, optimizer states, ...) are ignored, and when
 keys carry the ``matcher.`` prefix the keys without it (other sub-modules of the training
 module, e.g. the loss) are ignored too. Every remaining key must be exactly a key of the model
@@ -41,23 +41,40 @@ class CheckpointMismatchError(ValueError):
     """A checkpoint whose keys or shapes do not fit the TopicFM variant expected."""
 
 
-def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """Read the model tensors of a checkpoint file, ``matcher.`` prefix removed (see module doc)."""
+def read_state_dict(path: str | Path, allow_pickle: bool = False) -> dict[str, torch.Tensor]:
+    """Read the model tensors of a checkpoint file, ``matcher.`` prefix removed (see module doc).
+
+    A file that cannot be read raises ``CheckpointMismatchError`` naming it and what is wrong. Torch
+    files are read with ``weights_only=True``; a checkpoint that also pickles other objects is refused
+    unless ``allow_pickle`` (unpickling runs code from the file: only for checkpoints you trust).
+    """
     path = Path(path)
     if not path.is_file():
         raise WeightsNotFoundError(f"TopicFM weights {path} not found: {RELEASE_HINT}")
     if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        raw: Any = load_file(str(path))
+        try:
+            raw: Any = load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as err:
+            raise CheckpointMismatchError(f"{path}: not a readable .safetensors file ({err})") from None
     else:
         try:
             raw = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError as err:
-            # Lightning checkpoints may pickle training objects (hyper-parameters, callbacks) that
-            # the safe loader refuses; only a file the caller chose as weights reaches this point.
-            logger.warning("%s: not loadable with weights_only=True (%s); loading it in full", path, str(err)[:120])
-            raw = torch.load(path, map_location="cpu", weights_only=False)
+            if not allow_pickle:
+                raise CheckpointMismatchError(
+                    f"{path}: holds pickled Python objects besides tensors, and unpickling can run code from the "
+                    f"file; if you trust it, set matcher.topicfm.allow_pickle=true ({str(err).splitlines()[0][:100]})"
+                ) from None
+            logger.warning("%s: loading it with full unpickling (matcher.topicfm.allow_pickle=true)", path)
+            try:
+                raw = torch.load(path, map_location="cpu", weights_only=False)
+            except Exception as err2:  # any failure to unpickle is a broken file
+                raise CheckpointMismatchError(f"{path}: not a readable torch checkpoint ({err2})") from None
+        except Exception as err:  # torch raises many types (RuntimeError, EOFError, IndexError, ...) for junk
+            raise CheckpointMismatchError(f"{path}: not a readable torch checkpoint ({type(err).__name__}: {err})") from None
     if isinstance(raw, dict) and isinstance(raw.get("state_dict"), dict):
         raw = raw["state_dict"]
     if not isinstance(raw, dict) or not all(isinstance(v, torch.Tensor) for v in raw.values()):
@@ -148,9 +165,9 @@ def check_keys(state: dict[str, torch.Tensor], conf: dict[str, Any], source: str
         )
 
 
-def load_topicfm(path: str | Path, variant: str | None = None) -> TopicFM:
+def load_topicfm(path: str | Path, variant: str | None = None, allow_pickle: bool = False) -> TopicFM:
     """Build a TopicFM in eval mode from a checkpoint file, loading every tensor strictly."""
-    state = read_state_dict(path)
+    state = read_state_dict(path, allow_pickle)
     conf = infer_conf(state, variant)
     check_keys(state, conf, str(path))
     model = TopicFM(conf)

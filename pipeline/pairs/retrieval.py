@@ -16,16 +16,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.images import read_image
+from pipeline.io.pairs_file import Pair
 from pipeline.matchers.sift import SiftMatcher
+from pipeline.pairs.similarity import pairs_from_similarity
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
-    "vocabulary_size": 32,  # VLAD clusters
-    "max_size": 640,  # longest side at which the local features are computed
-    "max_keypoints": 1500,
-    "query_expansion": 6,  # average query expansion with this many nearest neighbours (0: off; <= a quarter of N-1)
-}
 KMEANS_ITERS = 20
 KMEANS_SAMPLES = 20000  # descriptors sampled (evenly over the images) to learn the vocabulary
 SEED = 0
@@ -92,12 +88,12 @@ def vlad(descriptors: np.ndarray, centres: np.ndarray) -> np.ndarray:
 
 
 def global_descriptors(image_dir: Path, names: list[str], conf: dict) -> np.ndarray:
-    """VLAD descriptor (N, k * 128) of every image, vocabulary learned on these images; ``conf`` as ``default_conf``."""
-    conf = {**default_conf, **{k: v for k, v in conf.items() if k in default_conf}}
+    """VLAD descriptor (N, k * 128) of every image, vocabulary learned on these images (``conf``: ``pairs.retrieval``)."""
     local = local_descriptors(Path(image_dir), names, int(conf["max_size"]), int(conf["max_keypoints"]))
     for name, desc in zip(names, local):
         if len(desc) == 0:
-            logger.warning("%s: no SIFT features for retrieval; its descriptor is zero (similarity 0 to every image)", Path(image_dir) / name)
+            logger.warning("%s: no SIFT features for retrieval; its descriptor is zero (similarity 0 to every image)",
+                           Path(image_dir) / name)
     per_image = max(1, KMEANS_SAMPLES // max(1, len(names)))
     rng = np.random.default_rng(SEED)
     sample = np.concatenate(
@@ -123,3 +119,12 @@ def query_expansion(descriptors: np.ndarray, n: int) -> np.ndarray:
     order = np.argsort(-sim, axis=1, kind="stable")[:, : n + 1]
     expanded = descriptors[order].sum(axis=1)
     return expanded / (np.linalg.norm(expanded, axis=1, keepdims=True) + 1e-12)
+
+
+def retrieval_pairs(image_dir: Path, names: list[str], conf: dict) -> list[Pair]:
+    """Pairs by global VLAD similarity (``conf``: ``pairs.retrieval``), connected, every image with partners."""
+    descriptors = global_descriptors(image_dir, names, conf)
+    return pairs_from_similarity(
+        names, descriptors @ descriptors.T, top_k=int(conf["top_k"]), min_similarity=float(conf["min_similarity"]),
+        max_extra=int(conf["max_extra"]), min_pairs_per_image=int(conf["min_pairs_per_image"]),
+    )

@@ -10,26 +10,18 @@ import itertools
 import logging
 from pathlib import Path
 
+from pipeline.geometry import estimate_fundamental
 from pipeline.images import read_image
+from pipeline.io.pairs_file import Pair
 from pipeline.matchers.sift import SiftMatcher
-from pipeline.pairs import Pair
-from pipeline.verification import estimate_fundamental
 
 logger = logging.getLogger(__name__)
 
-default_conf = {
-    "max_size": 480,  # longest side of the fast matching
-    "max_keypoints": 1000,
-    "min_inliers": 30,  # pairs with fewer MAGSAC inliers are dropped
-    "threshold_px": 1.5,  # MAGSAC threshold in pixels of the downscaled image
-    "max_iters": 1000,
-}
 SEED = 0
 
 
 def prematch_inliers(image_dir: Path, names: list[str], conf: dict, candidates: list[Pair] | None = None) -> dict[Pair, int]:
-    """Verified inlier count of every candidate pair (default: all pairs of ``names``)."""
-    conf = {**default_conf, **conf}
+    """Verified inlier count of every candidate pair (default: all pairs of ``names``); ``conf``: ``pairs.prematch``."""
     sift = SiftMatcher(max_size=int(conf["max_size"]), max_keypoints=int(conf["max_keypoints"]))
     features, scales = {}, {}
     for name in sorted(names):
@@ -48,7 +40,7 @@ def prematch_inliers(image_dir: Path, names: list[str], conf: dict, candidates: 
 
 def prematch_pairs(image_dir: Path, names: list[str], conf: dict) -> list[Pair]:
     """Pairs of ``names`` with at least ``conf['min_inliers']`` verified low-resolution inliers."""
-    min_inliers = int({**default_conf, **conf}["min_inliers"])
+    min_inliers = int(conf["min_inliers"])
     counts = prematch_inliers(image_dir, names, conf)
     kept = [p for p, n in counts.items() if n >= min_inliers]
     logger.info("prematch: %d of %d pairs have >= %d inliers", len(kept), len(counts), min_inliers)

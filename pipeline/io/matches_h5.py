@@ -1,0 +1,128 @@
+"""``matches-<matcher>-<hash>.h5``: the raw matches of stage 2, one group per pair.
+
+``/<name0>/<name1>`` holds ``keypoints0``, ``keypoints1`` (float32 (N, 2), original-image pixels,
+pixel centres at integer coordinates) and ``confidence`` (float32 (N,)). A pair group counts only
+when its attribute ``complete`` is set and its attribute ``images`` equals the identity of its two
+images (so a changed image invalidates exactly its pairs). The file attribute ``signature`` is the
+matcher's settings; a file made with other settings is never extended.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipeline.io.pairs_file import Pair
+
+logger = logging.getLogger(__name__)
+
+MATCH_KEYS = ("keypoints0", "keypoints1", "confidence")
+SPACE_MARGIN = 1 << 20  # bytes kept free for HDF5's own metadata
+
+
+def empty_matches() -> dict[str, np.ndarray]:
+    """The matches of a pair with none."""
+    return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),
+            "confidence": np.zeros(0, np.float32)}
+
+
+def pair_done(fh: h5py.File, a: str, b: str, identity: str | None = None) -> bool:
+    """True when the pair group was completely written (for these image identities, when given)."""
+    if a not in fh or b not in fh[a]:
+        return False
+    attrs = fh[a][b].attrs
+    return bool(attrs.get("complete", False)) and (identity is None or attrs.get("images") == identity)
+
+
+class MatchesWriter:
+    """The single writer of a matches file: resumes its ``.partial`` sibling pair by pair.
+
+    Opening moves a finished file with the same ``signature`` back to ``.partial`` (so new pairs
+    extend it); a partial file from other settings, or an unreadable one, is started again.
+    ``close`` renames the partial file into place.
+    """
+
+    def __init__(self, path: Path, signature: str) -> None:
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.exists():
+            if _signature_of(self.path) == signature:
+                os.replace(self.path, self.partial)
+            else:
+                self.path.unlink()
+        self.fh = self._open(signature)
+
+    def _open(self, signature: str) -> h5py.File:
+        if self.partial.exists():
+            if _signature_of(self.partial) == signature:
+                return h5py.File(self.partial, "a")
+            logger.info("%s was made with other settings or is unreadable; starting it again", self.partial)
+            self.partial.unlink()
+        fh = h5py.File(self.partial, "w")
+        fh.attrs["signature"] = signature
+        return fh
+
+    def done(self, a: str, b: str, identity: str | None = None) -> bool:
+        """True when pair (a, b) is already in the file for these image identities."""
+        return pair_done(self.fh, a, b, identity)
+
+    def write(self, a: str, b: str, matches: dict[str, np.ndarray], identity: str | None = None) -> None:
+        """Write one pair's matches and flush, so an interruption loses at most this pair.
+
+        HDF5 reports a full disk only while closing objects, where h5py cannot raise; so the free
+        space is checked first and a lack of it raised as a plain ``OSError`` (ENOSPC).
+        """
+        needed = sum(np.asarray(matches[k]).nbytes for k in MATCH_KEYS) * 2 + SPACE_MARGIN
+        if shutil.disk_usage(self.partial.parent).free < needed:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.partial))
+        group = self.fh.require_group(a)
+        if b in group:
+            del group[b]
+        g = group.create_group(b)
+        for key in MATCH_KEYS:
+            g.create_dataset(key, data=np.asarray(matches[key], dtype=np.float32))
+        if identity is not None:
+            g.attrs["images"] = identity
+        g.attrs["complete"] = True
+        self.fh.flush()
+
+    def close(self, finished: bool = True) -> None:
+        """Close the file; when ``finished``, rename the partial file into place."""
+        if self.fh.id.valid:
+            try:
+                self.fh.close()
+            except (OSError, RuntimeError):  # a failed flush: the next run finds the file unreadable and restarts it
+                if not finished:
+                    return
+                raise
+        if finished:
+            os.replace(self.partial, self.path)
+
+
+def _signature_of(path: Path) -> str | None:
+    try:
+        with h5py.File(path, "r") as fh:
+            sig = fh.attrs.get("signature")
+            return sig if isinstance(sig, str) else None
+    except OSError:
+        return None
+
+
+def read_matches(path: Path, pairs: list[Pair]) -> dict[Pair, dict[str, np.ndarray]]:
+    """Read the matches of ``pairs`` (empty arrays for a pair that is absent), opening the file once."""
+    out = {}
+    with h5py.File(path, "r") as fh:
+        for a, b in pairs:
+            if pair_done(fh, a, b):
+                g = fh[a][b]
+                out[(a, b)] = {k: g[k][()] for k in MATCH_KEYS}
+            else:
+                out[(a, b)] = empty_matches()
+    return out

@@ -1,0 +1,38 @@
+"""``verified.h5``: the geometrically verified pairs (stage 4's output).
+
+Per kept pair, ``/<name0>/<name1>/F`` (3x3, original-image pixels, pixel centres at integers) and
+``inliers`` (uint32 (K, 2) indices into the merged keypoints of ``keypoints.h5``), attribute
+``num_matches`` (matches before verification). Pairs with too few inliers are not stored.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipeline.atomic import h5_atomic
+from pipeline.io.pairs_file import Pair
+
+Verified = dict[Pair, tuple[np.ndarray, np.ndarray]]
+
+
+def write_verified(path: Path, verified: Verified, num_matches: dict[Pair, int]) -> None:
+    """Write ``verified.h5`` atomically."""
+    with h5_atomic(path) as fh:
+        for (a, b), (F, inliers) in verified.items():
+            g = fh.create_group(a).create_group(b) if a not in fh else fh[a].create_group(b)
+            g.create_dataset("F", data=F)
+            g.create_dataset("inliers", data=inliers.astype(np.uint32))
+            g.attrs["num_matches"] = num_matches[(a, b)]
+
+
+def read_verified(path: Path) -> Verified:
+    """All verified pairs: {(name0, name1): (F, inlier index pairs)}."""
+    out = {}
+    with h5py.File(path, "r") as fh:
+        for a in sorted(fh):
+            for b in sorted(fh[a]):
+                out[(a, b)] = (fh[a][b]["F"][()], fh[a][b]["inliers"][()])
+    return out

@@ -1,0 +1,64 @@
+"""The run's matcher: built once from the config, rebuilt only when its settings change, with the
+documented fallback to SIFT when the TopicFM weights file is missing."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from pipeline.cache import stage_key
+from pipeline.matchers import load_matcher
+from pipeline.matchers.base import Matcher
+
+logger = logging.getLogger(__name__)
+
+
+class WeightsError(ValueError):
+    """A TopicFM weights file that exists but cannot be used; the message names the file and the problem."""
+
+
+class MatcherProvider:
+    """Builds the configured matcher on first use (and again only when the matcher settings change),
+    falling back to SIFT with one loud warning when TopicFM weights are missing."""
+
+    def __init__(self, config: dict) -> None:
+        self.config = config
+        self._matcher: Matcher | None = None
+        self._key: str | None = None
+        self.fallback: str | None = None
+
+    @property
+    def name(self) -> str:
+        """Name of the matcher in use (the configured one before the first ``get``)."""
+        return self._matcher.name if self._matcher is not None else self.config["matcher"]["name"]
+
+    def get(self, config: dict | None = None) -> Matcher:
+        """The matcher for ``config`` (default: the run's config)."""
+        conf = (config or self.config)["matcher"]
+        key = stage_key(conf["name"], conf[conf["name"]], conf["sift"])  # only what the matcher reads
+        if self._matcher is None or key != self._key:
+            self._matcher, self._key = self._build(conf), key
+        return self._matcher
+
+    def _build(self, conf: dict) -> Matcher:
+        if conf["name"] != "topicfm":
+            return load_matcher(conf["name"], **conf[conf["name"]])
+        tconf = dict(conf["topicfm"])
+        weights = tconf["weights"]
+        if weights and Path(str(weights)).is_file():
+            try:
+                return load_matcher("topicfm", **tconf)  # resolves device "auto" itself
+            except (ValueError, OSError) as exc:  # unreadable or mismatched checkpoint: never silently SIFT
+                message = str(exc) if str(weights) in str(exc) else f"{weights}: {exc}"
+                raise WeightsError(f"cannot use the TopicFM weights (matcher.topicfm.weights): {message}") from None
+        if not weights and tconf["random_init"]:
+            return load_matcher("topicfm", **tconf)  # benchmarks: published widths, random weights
+        message = (f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
+                   "falling back to SIFT")
+        if self.fallback != message:
+            self.fallback = message
+            logger.warning("!" * 80)
+            logger.warning("!!! %s", message)
+            logger.warning("!!! put topicfm_fast.ckpt / topicfm_plus.ckpt there or pass --set matcher.topicfm.weights=PATH")
+            logger.warning("!" * 80)
+        return load_matcher("sift", **conf["sift"])

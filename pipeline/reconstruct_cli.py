@@ -1,0 +1,105 @@
+"""``python -m pipeline reconstruct``: options, the embedded default data, and the printed summary."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from pipeline.config import ConfigError, load_config
+from pipeline.evaluate import evaluate
+from pipeline.failures import Interrupted, fatal_io_error
+from pipeline.layout import LayoutError
+from pipeline.matchers.provider import WeightsError
+from pipeline.reconstruct import run
+from pipeline.summary import STAGES
+from pipeline.synth import make_scene
+
+logger = logging.getLogger(__name__)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``reconstruct`` command's options."""
+    p = argparse.ArgumentParser(
+        prog="python -m pipeline reconstruct",
+        description="Reconstruct IMC2023/IMC2024 scenes or a folder of images and write an IMC submission.",
+    )
+    p.add_argument("--data", type=Path, default=None,
+                   help="competition root (train/, test/) or a folder of images; default: the embedded synthetic "
+                        "scene, rendered on first use into WORK/synthetic-data")
+    p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
+    p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
+    p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
+    p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
+    p.add_argument("--scenes", nargs="+", metavar="DATASET/SCENE", help="only these scenes")
+    p.add_argument("--split", choices=["train", "test"], help="which split to use (default: test when a sample submission exists)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
+    p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
+    p.add_argument("--fresh", action="store_true",
+                   help="start over: recompute every stage and do not keep rows of an existing --out submission")
+    return p
+
+
+def default_data(work: Path) -> Path:
+    """The embedded default input: a 12-image synthetic scene with exact ground truth, rendered once."""
+    root = work / "synthetic-data"
+    if not (root / "train" / "train_labels.csv").exists():
+        logger.info("no --data given: rendering the embedded synthetic scene into %s", root)
+        make_scene(root, n_images=12, seed=0)
+    return root
+
+
+def score_against_labels(data: Path, split: str | None, submission: Path) -> dict[str, dict] | None:
+    """IMC2023 and IMC2024 scores of a train-split submission when its labels are present, else None."""
+    folder = data / "train"
+    labels, thresholds = folder / "train_labels.csv", folder / "train_thresholds.csv"
+    if split == "test" or not labels.is_file() or not thresholds.is_file():
+        return None
+    return {m: evaluate(labels, thresholds, submission, metric=m, allow_missing=True) for m in ("imc2023", "imc2024")}
+
+
+def cli(argv: list[str]) -> int:
+    """Run, print the per-scene summary (and scores on labelled data)."""
+    args = build_parser().parse_args(argv)
+    overrides = list(args.overrides)
+    if args.matcher:
+        overrides.append(f"matcher.name={args.matcher}")
+    try:
+        config = load_config(args.config, overrides)
+        if args.work.exists() and not args.work.is_dir():
+            logger.error("--work %s: is a file, not a folder", args.work)
+            return 1
+        data = args.data if args.data is not None else default_data(args.work)
+        summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after, fresh=args.fresh)
+    except (ConfigError, LayoutError, WeightsError) as exc:
+        logger.error("%s", exc)
+        return 2
+    except Interrupted as exc:
+        logger.error("%s", exc)
+        return 130
+    except KeyboardInterrupt:
+        logger.error("interrupted; rerun the same command to resume")
+        return 130
+    except OSError as exc:
+        message = fatal_io_error(exc)
+        if message is None:
+            raise
+        logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, args.out, args.work)
+        return 1
+    print(summary.table())
+    if summary.matcher_fallback:
+        print(f"\nNOTE: {summary.matcher_fallback}")
+    if args.stop_after is None:
+        try:
+            scores = score_against_labels(data, summary.split, args.out)
+        except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
+            logger.warning("could not score against the train labels: %s", exc)
+            scores = None
+        if scores:
+            ran = {s.key for s in summary.scenes}
+            print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
+            for key in sorted(ran & set(scores["imc2023"]["scenes"])):
+                print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
+    print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
+    return 0

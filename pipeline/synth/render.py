@@ -1,0 +1,185 @@
+"""Procedural textures and the exact per-pixel-centre rasteriser of the synthetic scene."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import cv2
+import numpy as np
+
+from pipeline.synth.geometry import Plane, View
+
+NOISE_OCTAVES = ((3, 0.30), (7, 0.42), (16, 0.48), (40, 0.42), (100, 0.30))  # (cell size in texels, amplitude)
+MARK_AREA = 150  # texels per random mark
+MARK_MAX = 10  # largest mark radius in texels
+# Texture styles: (noise amplitude factor, texels per mark relative to MARK_AREA, mark contrast, least marks).
+# "low" is nearly textureless: faint noise and a few faint marks.
+TEXTURE_STYLES: dict[str, tuple[float, int, float, int]] = {"normal": (1.0, 1, 1.0, 8), "low": (0.08, 40, 0.15, 2)}
+
+
+def make_texture(rng: np.random.Generator, columns: int, rows: int, style: str = "normal") -> np.ndarray:
+    """Non-repeating RGB texture: multi-scale noise, blobs, bars, stripes and glyphs (uint8, rows x columns x 3)."""
+    noise_gain, sparsity, contrast, least = TEXTURE_STYLES[style]
+    tint = rng.uniform(-0.15, 0.15, 3).astype(np.float32)
+    image = np.full((rows, columns, 3), 0.5, np.float32) + tint
+    for cell, amplitude in NOISE_OCTAVES:
+        grid = rng.random((rows // cell + 3, columns // cell + 3, 3), dtype=np.float32) - 0.5
+        grid = cv2.resize(grid, (grid.shape[1] * cell, grid.shape[0] * cell), interpolation=cv2.INTER_CUBIC)
+        image += (amplitude * noise_gain) * grid[cell : cell + rows, cell : cell + columns]
+    canvas = np.clip(image * 255, 0, 255).astype(np.uint8)
+    n = max(least, rows * columns // (MARK_AREA * sparsity))
+    # Draw every mark's parameters at once (one rng call per parameter, not per mark).
+    kinds = rng.integers(0, 5, n).tolist()
+    colours = rng.integers(0, 256, (n, 3))
+    if contrast != 1.0:  # pull the marks' colours towards the surface colour
+        base = 255 * (0.5 + tint.astype(np.float64))
+        colours = np.rint(base + contrast * (colours - base)).clip(0, 255).astype(np.int64)
+    colours = colours.tolist()
+    centres = np.column_stack([rng.integers(0, columns, n), rng.integers(0, rows, n)]).tolist()
+    sizes = rng.integers(2, MARK_MAX, (n, 2)).tolist()
+    offsets = rng.integers(-4 * MARK_MAX, 4 * MARK_MAX, (n, 2)).tolist()
+    angles = rng.uniform(0, 180, n).tolist()
+    widths = rng.integers(1, 4, n).tolist()
+    fonts = rng.integers(0, 8, n).tolist()
+    scales = rng.uniform(0.3, 1.0, n).tolist()
+    glyphs = rng.integers(33, 127, (n, 4)).tolist()
+    lengths = rng.integers(1, 5, n).tolist()
+    for i, kind in enumerate(kinds):
+        (x, y), (w, h), colour = centres[i], sizes[i], tuple(colours[i])
+        if kind == 0:
+            cv2.circle(canvas, (x, y), w, colour, -1, cv2.LINE_AA)
+        elif kind == 1:
+            cv2.rectangle(canvas, (x, y), (x + 2 * w, y + 2 * h), colour, -1)
+        elif kind == 2:
+            cv2.ellipse(canvas, (x, y), (w, h // 2 + 1), angles[i], 0, 360, colour, -1, cv2.LINE_AA)
+        elif kind == 3:
+            cv2.line(canvas, (x, y), (x + offsets[i][0], y + offsets[i][1]), colour, widths[i], cv2.LINE_AA)
+        else:
+            text = "".join(chr(c) for c in glyphs[i][: lengths[i]])
+            cv2.putText(canvas, text, (x, y), fonts[i], scales[i], colour, min(widths[i], 2), cv2.LINE_AA)
+    # Band-limit a little so minified views do not alias.
+    return cv2.GaussianBlur(canvas, (0, 0), 0.7)
+
+
+def _texture_homography(plane: Plane, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Homography from texel coordinates (centres at integers) to image pixel coordinates."""
+    columns, rows = plane.texture_shape()
+    du = plane.u * plane.extent[0] / (columns - 1)
+    dv = plane.v * plane.extent[1] / (rows - 1)
+    return K @ np.column_stack([R @ du, R @ dv, R @ plane.origin + t])
+
+
+def _plane_bbox(
+    plane: Plane, K: np.ndarray, R: np.ndarray, t: np.ndarray, size: tuple[int, int]
+) -> tuple[int, int, int, int] | None:
+    """Pixel box (x0, y0, x1, y1), end-exclusive, that can contain the plane; None when it cannot be seen."""
+    centre = -R.T @ t
+    if plane.normal @ (centre - plane.origin) <= 1e-9:
+        return None  # seen from behind
+    corners = [
+        plane.origin + a * plane.extent[0] * plane.u + b * plane.extent[1] * plane.v for a in (0, 1) for b in (0, 1)
+    ]
+    cam = np.array([R @ c + t for c in corners])
+    width, height = size
+    if np.all(cam[:, 2] <= 1e-6):
+        return None
+    if np.any(cam[:, 2] <= 1e-6):
+        return 0, 0, width, height  # crosses the camera plane: test every pixel
+    pix = (K @ cam.T).T
+    pix = pix[:, :2] / pix[:, 2:]
+    x0, y0 = np.floor(pix.min(axis=0)).astype(int) - 1
+    x1, y1 = np.ceil(pix.max(axis=0)).astype(int) + 2
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width), min(y1, height)
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def rasterise(
+    planes: list[Plane],
+    K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    size: tuple[int, int],
+    textures: list[np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per-pixel inverse depth (0 = nothing), plane index (-1 = nothing) and, with textures, float RGB."""
+    width, height = size
+    inv_depth = np.zeros((height, width), np.float64)
+    plane_id = np.full((height, width), -1, np.int32)
+    colour = np.zeros((height, width, 3), np.float32) if textures is not None else None
+    K_inv = np.linalg.inv(K)
+    light = np.array([0.4, -0.3, 0.87]) / np.linalg.norm([0.4, -0.3, 0.87])
+    for index, plane in enumerate(planes):
+        box = _plane_bbox(plane, K, R, t, size)
+        if box is None:
+            continue
+        x0, y0, x1, y1 = box
+        us, vs = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
+        # Plane in camera coordinates n_c . x = d_c; a pixel ray x = z K^-1 p hits it at 1/z = (K^-T n_c) . p / d_c.
+        n_c = R @ plane.normal
+        d_c = n_c @ (R @ plane.origin + t)
+        g = K_inv.T @ n_c / d_c
+        inv_z = g[0] * us + g[1] * vs + g[2]
+        H = _texture_homography(plane, K, R, t)
+        H_inv = np.linalg.inv(H)
+        w = H_inv[2, 0] * us + H_inv[2, 1] * vs + H_inv[2, 2]
+        a = (H_inv[0, 0] * us + H_inv[0, 1] * vs + H_inv[0, 2]) / w
+        b = (H_inv[1, 0] * us + H_inv[1, 1] * vs + H_inv[1, 2]) / w
+        columns, rows = plane.texture_shape()
+        window = inv_depth[y0:y1, x0:x1]
+        hit = (inv_z > 0) & (inv_z > window) & (a >= 0) & (a <= columns - 1) & (b >= 0) & (b <= rows - 1)
+        if not hit.any():
+            continue
+        window[hit] = inv_z[hit]
+        plane_id[y0:y1, x0:x1][hit] = index
+        if colour is not None and textures is not None:
+            shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+            warped = cv2.warpPerspective(textures[index], shift @ H, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REPLICATE)
+            shade = 0.6 + 0.4 * max(0.0, float(plane.normal @ light))
+            colour[y0:y1, x0:x1][hit] = warped[hit].astype(np.float32) * shade
+    return inv_depth, plane_id, colour
+
+
+def photograph(colour: np.ndarray, plane_id: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Sky where nothing was hit, then a small brightness change and sensor noise; uint8 RGB."""
+    height = colour.shape[0]
+    sky = np.linspace(np.array([150, 180, 225]), np.array([205, 220, 240]), height, dtype=np.float32)
+    colour = np.where((plane_id < 0)[..., None], sky[:, None, :], colour)
+    gain = rng.uniform(0.9, 1.1)
+    bias = rng.uniform(-8, 8)
+    noisy = colour * gain + bias + rng.normal(0.0, 1.2, colour.shape).astype(np.float32)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
+def render_view(
+    planes: list[Plane],
+    textures: list[np.ndarray],
+    K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    size: tuple[int, int],
+    rotation_deg: int,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Photograph of one view (uint8 RGB); a view rotated in-plane gets the sky and noise of the upright view, rotated."""
+    _, plane_id, colour = rasterise(planes, K, R, t, size, textures)
+    assert colour is not None
+    turns = (rotation_deg // 90) % 4
+    if not turns:
+        return photograph(colour, plane_id, rng)
+    upright = photograph(np.rot90(colour, -turns), np.rot90(plane_id, -turns), rng)
+    return np.ascontiguousarray(np.rot90(upright, turns))
+
+
+
+def render_views(
+    key: Sequence[int], planes: list[Plane], views: list[View], texture: str = "normal"
+) -> Iterator[np.ndarray]:
+    """Photographs of the views, in order; textures from the rng stream ``[*key, 1]``, view i's noise from ``[*key, 2, i]``."""
+    texture_rng = np.random.default_rng([*key, 1])
+    textures = [make_texture(texture_rng, *plane.texture_shape(), style=texture) for plane in planes]
+    for i, view in enumerate(views):
+        yield render_view(planes, textures, view.K, view.R, view.t, view.size, view.rotation_deg,
+                          np.random.default_rng([*key, 2, i]))

@@ -1,0 +1,92 @@
+"""The package's structure: no import cycle anywhere, stages never import each other, and the
+shared vocabulary (pairs, HDF5 files, geometry) lives outside the stages."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "pipeline"
+STAGE_MODULES = {"pipeline.pairs", "pipeline.match_pairs", "pipeline.keypoints", "pipeline.verification",
+                 "pipeline.database", "pipeline.mapping"}
+
+
+def module_name(path: Path) -> str:
+    """Dotted module name of a file of the package."""
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def package_imports() -> dict[str, set[str]]:
+    """Every module of ``pipeline`` -> the package modules it imports (anywhere in the file, not only at the top)."""
+    modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        deps: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            targets: list[str] = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            for t in targets:
+                if t.startswith("pipeline"):
+                    # the deepest package module the import names (a name imported from a module is not one)
+                    while t not in modules and "." in t:
+                        t = t.rsplit(".", 1)[0]
+                    if t in modules and t != name:
+                        deps.add(t)
+        graph[name] = deps
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` as a list of modules, or None."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        stack.append(node)
+        for dep in sorted(graph.get(node, ())):
+            if state.get(dep) == 1:
+                return stack[stack.index(dep):] + [dep]
+            if dep not in state and (cycle := visit(dep)):
+                return cycle
+        stack.pop()
+        state[node] = 2
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (cycle := visit(node)):
+            return cycle
+    return None
+
+
+def test_the_cycle_finder_finds_a_cycle() -> None:
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_no_import_cycle_in_the_package() -> None:
+    graph = package_imports()
+    assert "pipeline.reconstruct" in graph and graph["pipeline.reconstruct"]  # the parser sees imports
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+def test_stages_never_import_each_other() -> None:
+    graph = package_imports()
+    for stage in STAGE_MODULES:
+        others = {d for d in graph[stage] if any(d == s or d.startswith(s + ".") for s in STAGE_MODULES - {stage})}
+        assert not others, f"{stage} imports the stage(s) {sorted(others)}"
+
+
+def test_every_module_imports_cleanly_in_a_fresh_interpreter() -> None:
+    import subprocess
+    import sys
+
+    names = sorted(n for n in package_imports() if not n.endswith("__main__"))  # __main__ runs the CLI
+    code = f"import importlib\nfor n in {names!r}:\n    importlib.import_module(n)\n"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent)
+    assert proc.returncode == 0, proc.stderr

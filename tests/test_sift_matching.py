@@ -1,0 +1,185 @@
+"""SIFT matching: the fast matcher (bf16 candidates + exact float32 re-scoring) gives exactly the
+matches of the plain float32 computation (full similarity matrix, ``topk(2)``, ``argmax``)."""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from pipeline.matchers import sift
+from pipeline.matchers.sift import SiftFeatures, SiftMatcher, match_descriptors
+
+
+def reference(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.85, mutual: bool = True):
+    """Straightforward matching: full float32 similarity matrix, ``topk(2)`` rows, ``argmax`` columns."""
+    a = torch.nn.functional.normalize(torch.from_numpy(d0.astype(np.float32)), dim=1)
+    b = torch.nn.functional.normalize(torch.from_numpy(d1.astype(np.float32)), dim=1)
+    sim = a @ b.T
+    top = sim.topk(2, dim=1)
+    dist = (2.0 - 2.0 * top.values).clamp_min(0.0).sqrt()
+    r = dist[:, 0] / dist[:, 1].clamp_min(1e-12)
+    idx1 = top.indices[:, 0]
+    keep = r < ratio
+    if mutual:
+        keep &= sim.argmax(dim=0)[idx1] == torch.arange(len(idx1))
+    return torch.nonzero(keep).squeeze(1).numpy(), idx1[keep].numpy(), (1.0 - r[keep]).numpy()
+
+
+def assert_same_matches(got, want) -> None:
+    """Identical index pairs and confidences.
+
+    Confidences are bit-identical where the exact re-scoring reproduces the BLAS kernel of the full
+    product (MKL, measured); elsewhere a summation order may differ in the last bits of a
+    similarity, which ``1 - ratio`` amplifies near identical descriptors (distance ~0).
+    """
+    i0, i1, conf = got
+    r0, r1, rconf = want
+    assert len(i0) == len(r0), f"{len(i0)} matches, reference {len(r0)}"
+    np.testing.assert_array_equal(i0, r0)
+    np.testing.assert_array_equal(i1, r1)
+    assert conf.dtype == np.float32
+    if torch.backends.mkl.is_available():
+        np.testing.assert_array_equal(conf, rconf)
+    else:
+        np.testing.assert_allclose(conf, rconf, rtol=0, atol=1e-3)
+
+
+def planted(n0: int, n1: int, seed: int, signed: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Random unit descriptors; some rows of d1 are noisy copies of rows of d0 (noise from tiny to
+    large, so the ratio test keeps some and rejects others), plus exact duplicate rows in d0."""
+    rng = np.random.default_rng(seed)
+    d0 = rng.standard_normal((n0, 128)).astype(np.float32)
+    d1 = rng.standard_normal((n1, 128)).astype(np.float32)
+    if not signed:  # SIFT-like: non-negative
+        d0, d1 = np.abs(d0) ** 2, np.abs(d1) ** 2
+    n_true = min(n0, n1) // 2
+    i = rng.choice(n0, n_true, replace=False)
+    j = rng.choice(n1, n_true, replace=False)
+    noise = rng.uniform(0.0, 1.5, (n_true, 1)).astype(np.float32)
+    d1[j] = d0[i] / np.linalg.norm(d0[i], axis=1, keepdims=True) + noise * rng.standard_normal(
+        (n_true, 128)
+    ).astype(np.float32) / np.sqrt(128)
+    if not signed:
+        d1 = np.abs(d1)
+    dup = rng.choice(np.setdiff1d(np.arange(n0), i), 20, replace=False)
+    d0[dup] = d0[i[20:40]]  # duplicates: a column's argmax tie goes to the lower row
+    return d0, d1
+
+
+@pytest.mark.parametrize(
+    ("n0", "n1", "seed", "signed", "mutual", "ratio"),
+    [
+        (3000, 2500, 0, False, True, 0.85),
+        (2500, 3000, 1, False, False, 0.85),
+        (3000, 2500, 2, True, True, 0.85),
+        (1030, 700, 3, True, False, 0.95),
+        (3000, 2500, 4, False, True, 0.6),
+    ],
+)
+def test_random_descriptors_match_reference(n0, n1, seed, signed, mutual, ratio) -> None:
+    d0, d1 = planted(n0, n1, seed, signed)
+    want = reference(d0, d1, ratio, mutual)
+    assert 50 < len(want[0]) < min(n0, n1)  # the ratio test keeps some, rejects others
+    assert_same_matches(match_descriptors(d0, d1, ratio, mutual, small_product=0), want)
+
+
+def test_small_inputs_take_the_plain_path() -> None:
+    d0, d1 = planted(300, 100, 5)  # N1 <= one chunk
+    assert_same_matches(match_descriptors(d0, d1, 0.85, True), reference(d0, d1))
+
+
+def _shifted_crops(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Two overlapping crops (shifted, one slightly scaled) of one textured random image."""
+    rng = np.random.default_rng(seed)
+    base = np.zeros((1000, 1300), np.float32)
+    for sigma, weight in [(1.5, 0.5), (4.0, 1.0), (12.0, 2.0)]:
+        base += weight * cv2.GaussianBlur(rng.standard_normal(base.shape).astype(np.float32), (0, 0), sigma)
+    img = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    crop0 = img[50:850, 50:1150]
+    crop1 = cv2.resize(img[130:930, 170:1270], None, fx=0.9, fy=0.9, interpolation=cv2.INTER_AREA)
+    return crop0, crop1
+
+
+def _synthetic_pair() -> tuple[np.ndarray, np.ndarray]:
+    from pipeline.synth import make_scene
+
+    with tempfile.TemporaryDirectory() as tmp:
+        scene = make_scene(Path(tmp), n_images=2, size=(800, 600))
+        return tuple(cv2.imread(str(scene.image_dir / n), cv2.IMREAD_GRAYSCALE) for n in scene.names)
+
+
+@pytest.fixture(scope="module", params=["crops", "synth"])
+def sift_pair(request) -> tuple[SiftFeatures, SiftFeatures]:
+    images = _shifted_crops() if request.param == "crops" else _synthetic_pair()
+    matcher = SiftMatcher()
+    f0, f1 = (matcher.extract(im) for im in images)
+    assert len(f0.keypoints) > 2000 and len(f1.keypoints) > 2000
+    return f0, f1
+
+
+def test_real_sift_features_match_reference(sift_pair) -> None:
+    f0, f1 = sift_pair
+    want = reference(f0.descriptors, f1.descriptors)
+    assert len(want[0]) > 300
+    assert_same_matches(match_descriptors(f0.descriptors, f1.descriptors, 0.85, True), want)
+    out = SiftMatcher().match_features(f0, f1)
+    np.testing.assert_array_equal(out["keypoints0"], f0.keypoints[want[0]])
+    np.testing.assert_array_equal(out["keypoints1"], f1.keypoints[want[1]])
+
+
+def test_the_equality_check_has_teeth(sift_pair) -> None:
+    """Plain bf16 matching (no exact re-scoring) does change matches, so equality is not luck."""
+    f0, f1 = sift_pair
+    changed = 0
+    for ratio in (0.8, 0.85, 0.9):
+        a = torch.nn.functional.normalize(torch.from_numpy(f0.descriptors), dim=1).bfloat16()
+        b = torch.nn.functional.normalize(torch.from_numpy(f1.descriptors), dim=1).bfloat16()
+        sim = (a @ b.T).float()
+        top = sim.topk(2, dim=1)
+        dist = (2.0 - 2.0 * top.values).clamp_min(0.0).sqrt()
+        keep = dist[:, 0] / dist[:, 1].clamp_min(1e-12) < ratio
+        keep &= sim.argmax(dim=0)[top.indices[:, 0]] == torch.arange(len(keep))
+        want = reference(f0.descriptors, f1.descriptors, ratio)
+        changed += set(torch.nonzero(keep).squeeze(1).tolist()) != set(want[0].tolist())
+    assert changed
+
+
+@pytest.mark.parametrize("source", ["random", "sift"])
+def test_error_bound_holds(source, sift_pair) -> None:
+    """|bf16 product - float32 product| stays within the bound the candidate search relies on."""
+    if source == "random":
+        d0, d1 = planted(2000, 1500, 6, signed=True)
+    else:
+        d0, d1 = sift_pair[0].descriptors[:2500], sift_pair[1].descriptors[:2500]
+    x = torch.nn.functional.normalize(torch.from_numpy(d0), dim=1)
+    y = torch.nn.functional.normalize(torch.from_numpy(d1), dim=1)
+    xb, yb = x.bfloat16(), y.bfloat16()
+    err_x, err_y = sift._bf16_error_bounds(x, xb, y, yb)
+    exact = (x @ y.T).double()
+    rounded = (xb @ yb.T).double()
+    low, high = sift._rounding_interval(sift._to_keys_((xb @ yb.T).view(torch.int16)))
+    assert bool(((low <= rounded) & (rounded <= high)).all())
+    bound = torch.minimum(err_x[:, None], err_y[None, :])
+    # The float32 value before bf16 rounding lies in [low, high]: the bound covers |that - exact|.
+    worst = torch.maximum(exact - high, low - exact)
+    assert bool((worst <= bound).all()), float((worst - bound).max())
+
+
+def test_deterministic_and_thread_independent(sift_pair) -> None:
+    f0, f1 = sift_pair
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = [SiftMatcher().match_features(f0, f1) for _ in range(2)]
+        torch.set_num_threads(2)
+        two = SiftMatcher().match_features(f0, f1)
+    finally:
+        torch.set_num_threads(threads)
+    for other in (one[1], two):
+        for key in ("keypoints0", "keypoints1", "confidence"):
+            np.testing.assert_array_equal(one[0][key], other[key])
