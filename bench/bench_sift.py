@@ -1,12 +1,15 @@
 """Benchmark SIFT descriptor matching per image pair: the old float32 path (full similarity matrix,
 ``topk(2)`` rows, ``argmax`` columns; kept verbatim below as the baseline) against the current
-``SiftMatcher.match_features`` (bf16 candidate search + exact float32 re-scoring).
+``SiftMatcher.match_features`` (bf16 candidate search + exact float32 re-scoring), which runs with
+one torch thread whatever the setting (see ``match_descriptors``); at 2 threads the last column
+times the new path with 2 threads too (``threads=None``).
 
 Features: RootSIFT (``SiftMatcher.extract``: longest side 1600 px, contrast threshold 0.02) of
 strecha/fountain-P11 images 0000 and 0001, or, without ../shared, a synthetic pair rendered at
 1600x1200. Each size n uses the first n keypoints of an extraction with enough features. Prints one
 Markdown table: per-pair time of both (median of interleaved repeats), speed-up, match counts,
-whether the matches are identical (indices, and confidences bit for bit), at 1 and 2 torch threads.
+whether the matches are identical (indices, and confidences bit for bit) and deterministic, at 1
+and 2 torch threads.
 
     python bench/bench_sift.py                 # 2k, 4k, 8k keypoints, 5 repeats (~1 min here)
     python bench/bench_sift.py --sizes 8000 --repeats 9 --threads 1
@@ -27,7 +30,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline.matchers.sift import SiftFeatures, SiftMatcher  # noqa: E402
+from pipeline.matchers.sift import SiftFeatures, SiftMatcher, match_descriptors  # noqa: E402
 
 FOUNTAIN = REPO.parent / "shared" / "data" / "imc" / "train" / "strecha" / "fountain-P11" / "images"
 
@@ -80,7 +83,19 @@ def features(images: list[np.ndarray], n: int) -> tuple[SiftFeatures, SiftFeatur
 
 
 def same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    """Same keypoint pairs and bit-identical confidences."""
     return all(np.array_equal(a[k], b[k]) for k in ("keypoints0", "keypoints1", "confidence"))
+
+
+def verdict(ref: dict[str, np.ndarray], new: dict[str, np.ndarray], deterministic: bool) -> str:
+    """'yes' (bit-identical), or what differs."""
+    if not deterministic:
+        return "NOT deterministic"
+    if same(ref, new):
+        return "yes"
+    if all(np.array_equal(ref[k], new[k]) for k in ("keypoints0", "keypoints1")):
+        return f"matches yes; max conf diff {np.abs(ref['confidence'] - new['confidence']).max():.1e}"
+    return "NO"
 
 
 def main() -> None:
@@ -95,16 +110,17 @@ def main() -> None:
     matcher = SiftMatcher()
     print(f"SIFT matching per pair, {source}; ratio {matcher.conf['ratio']}, mutual {matcher.conf['mutual']};")
     print(f"median of {args.repeats} interleaved repeats (2 shared CPU cores: absolute times drift, ratios less)\n")
-    print("| threads | keypoints | old (ms) | new (ms) | speed-up | matches old | matches new | identical |")
-    print("|---:|---|---:|---:|---:|---:|---:|---|")
+    print("| threads | keypoints | old (ms) | new (ms) | speed-up | matches old | matches new | identical "
+          "| new, same threads (ms) |")
+    print("|---:|---|---:|---:|---:|---:|---:|---|---:|")
     threads0 = torch.get_num_threads()
     for threads in args.threads:
         torch.set_num_threads(threads)
         for f0, f1 in pairs.values():
             ref = old_match_features(matcher.conf, f0, f1)  # warm-up, and the results compared
             new = matcher.match_features(f0, f1)
-            identical = same(ref, new)
-            t_old, t_new = [], []
+            deterministic = True
+            t_old, t_new, t_same = [], [], []
             for _ in range(args.repeats):
                 t = time.perf_counter()
                 old_match_features(matcher.conf, f0, f1)
@@ -112,12 +128,21 @@ def main() -> None:
                 t = time.perf_counter()
                 again = matcher.match_features(f0, f1)
                 t_new.append(time.perf_counter() - t)
-                identical &= same(new, again)  # deterministic
+                deterministic &= same(new, again)
+                if threads > 1:
+                    t = time.perf_counter()
+                    i0, i1, conf = match_descriptors(
+                        f0.descriptors, f1.descriptors, matcher.conf["ratio"], matcher.conf["mutual"], threads=None
+                    )
+                    t_same.append(time.perf_counter() - t)
+                    deterministic &= same(new, {"keypoints0": f0.keypoints[i0], "keypoints1": f1.keypoints[i1],
+                                                "confidence": conf})  # 2 threads: same output
             old_ms, new_ms = 1e3 * float(np.median(t_old)), 1e3 * float(np.median(t_new))
+            same_ms = f"{1e3 * float(np.median(t_same)):.0f}" if t_same else "="
             print(
                 f"| {threads} | {len(f0.keypoints)} x {len(f1.keypoints)} | {old_ms:.0f} | {new_ms:.0f} | "
                 f"{old_ms / new_ms:.1f}x | {len(ref['confidence'])} | {len(new['confidence'])} | "
-                f"{'yes' if identical else 'NO'} |",
+                f"{verdict(ref, new, deterministic)} | {same_ms} |",
                 flush=True,
             )
     torch.set_num_threads(threads0)

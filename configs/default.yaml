@@ -8,8 +8,7 @@ pairs:
   # Below this many images every pair is matched (exhaustive), whatever `strategies` says.
   exhaustive_below: 20
   retrieval:
-    # Global VLAD descriptor over RootSIFT (vocabulary learned on the scene itself, no weights);
-    # the pair graph is always made connected (components joined by their most similar pair).
+    # Global VLAD descriptor over RootSIFT (vocabulary learned on the scene itself, no weights).
     top_k: 20              # most similar images kept per image
     min_similarity: -1.0   # top_k partners below this cosine similarity are dropped (-1: off)...
     max_extra: 0           # ...and up to this many more per image above it are added (0: none)
@@ -18,6 +17,8 @@ pairs:
     max_size: 640          # longest side at which retrieval features are computed
     max_keypoints: 1500
     query_expansion: 6     # average query expansion with this many nearest neighbours (0: off; at most (N-1)/4)
+    connect: true          # join the pair graph's components by their most similar pair (one scene per folder;
+                           # IMC2025 runs set it false: a mixed folder must not be forced into one graph)
   prematch:
     # Fast low-resolution SIFT on every pair; keeps pairs with enough MAGSAC inliers (cost ~N^2).
     max_size: 480
@@ -40,7 +41,13 @@ matcher:
     max_size: 1472                       # longest side fed to the network (the paper's IMC setting)
     match_threshold: 0.25                # coarse dual-softmax confidence threshold (the authors' test setting)
     device: auto                         # auto | cpu | cuda
-    fp16: true                           # fp16 autocast on CUDA (ignored on CPU)
+    fp16: true                           # fp16 autocast on CUDA (ignored on CPU); with precision: auto
+    precision: auto                      # fp32 | bf16 | auto: fp16 on CUDA if fp16, bf16 on a CPU with AMX /
+                                         # AVX-512 BF16, else fp32. auto because bf16 agrees with fp32 closely
+                                         # (bench_topicfm.py --agreement; TopicFM-fast, fixture / 1472x1104
+                                         # texture: 95.7% / 98.9% of coarse matches kept, refined keypoints
+                                         # moved by median 0.02 / 0.01 px, p99 1.2 / 2.3 px) for ~1.8x less
+                                         # CPU time; fp32 stays equal to the authors' outputs to rounding
     random_init: false                   # with weights: null, random published-width weights (benchmarks only)
     chunk_size: 1024                     # rows per chunk of the memory-bounded coarse matching (same matches)
     allow_pickle: false                  # accept checkpoints that also pickle Python objects; unpickling runs
@@ -74,11 +81,11 @@ cameras:
   # auto: images with the same EXIF make/model/focal and size share one; images without EXIF share by
   # size when they come in at most 2 sizes (one capture), else every image has its own (a mixed folder).
   mode: auto
-  # When the grouped model is doubtful (images left unregistered, more than one model, or a mean
-  # reprojection error above fallback_max_reproj_px), also map with per-image cameras and keep that
-  # model only if it registers more images (or as many with a lower error).
+  # When cameras are shared, also map with per-image cameras and keep that model when the grouped one
+  # registers fewer images or its mean reprojection error is above fallback_error_ratio x the per-image
+  # one (cameras wrongly shared, e.g. two lenses of one image size without EXIF). Costs one more mapping.
   fallback_per_image: true
-  fallback_max_reproj_px: 1.5
+  fallback_error_ratio: 1.5
   focal_prior: 1.2          # without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
 
 mapping:
@@ -101,9 +108,26 @@ mapping:
     max_reg_trials: 6
   final_ba: false           # one more global bundle adjustment of the best model
 
+imc2025:
+  # IMC2025 flat folders (DIR/{train,test}/<dataset>/*, scenes and outlier images mixed): each dataset is
+  # reconstructed as one scene with mapping.multiple_models true and pairs.retrieval.connect false (set
+  # by the run); every model is a cluster (an image in several models goes to the largest), the other
+  # images are outliers.
+  min_model_size: 3         # mapping.min_model_size for IMC2025 datasets (smallest model the mapper keeps)
+  min_cluster_size: 3       # clusters with fewer images are written as outliers
+  split_components: true    # map each connected component of the verified pair graph (pairs with at least
+                            # mapping.min_num_matches inliers) on its own, so no weak link joins two places, with
+                            # camera grouping and exhaustive pairs per component (dev mix: 100 vs 93.3, 4-11% more time)
+
 run:
   seed: 0
   colmap_log_level: 2     # pycolmap's glog level: 0 info, 1 warnings, 2 errors only
+  executor: local         # pair matching: local (this process) | ray (Ray actors; see bench/README_ray.md)
+  ray:                    # used with executor: ray
+    address: null         # null: start a local Ray instance sized to this machine; else join it (e.g. "auto", "HOST:6379")
+    num_workers: 2        # matcher actors, each holding its own loaded matcher (one per GPU for TopicFM)
+    gpus_per_worker: 0.0  # GPUs reserved per actor (1.0: one GPU each; 0: CPU matching)
+    cpus_per_worker: 1.0  # CPUs reserved per actor; also its torch/OpenCV thread count (at least 1)
 
 fmatrix:
   # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.

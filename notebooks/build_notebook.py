@@ -98,7 +98,10 @@ from IPython.display import Image, Markdown, display
 from pipeline.budget import TimeBudget
 from pipeline.cli import setup_logging
 from pipeline.config import load_config
-from pipeline.layout import detect_layout, read_sample_submission
+from pipeline.imc2025.layout import detect_imc2025
+from pipeline.imc2025.picture import draw_dataset_graph
+from pipeline.imc2025.run import report, run_imc2025
+from pipeline.layout import detect_layout, imc2025_split, read_sample_submission
 from pipeline.reconstruct import run
 from pipeline.visualize import draw_scene_pair, plot_cameras
 
@@ -107,7 +110,8 @@ if not DATA:
     raise FileNotFoundError(f"no image-matching-challenge-* folder with a sample_submission.csv under {KAGGLE_INPUT}; set PIPELINE_DATA")
 overrides = ([f"matcher.name={MATCHER}"] if MATCHER else []) + ([f"matcher.topicfm.weights={WEIGHTS}"] if WEIGHTS else []) + OVERRIDES
 config = load_config(CONFIG, overrides)
-layout = detect_layout(DATA)
+IMC2025 = imc2025_split(DATA, None) is not None  # flat mixed folders: scenes are found by clustering
+layout = detect_imc2025(DATA) if IMC2025 else detect_layout(DATA)
 PICTURES.mkdir(parents=True, exist_ok=True)
 print(layout.describe())
 print("matcher:", config["matcher"]["name"], "| overrides:", overrides)
@@ -119,11 +123,15 @@ Pair selection for every scene (cheap). This run also writes `submission.csv` wi
 every image, so a valid file exists from here on."""
 
 PAIRS = '''\
-pairs_run = run(DATA, OUT, config, WORK, stop_after="pairs")
-display(Markdown("\\n".join(
-    ["| scene | images | pairs | status |", "|---|---|---|---|"]
-    + [f"| {s.key} | {s.images} | {s.pairs} | {s.status.get('pairs', s.error or '; '.join(s.problems))} |" for s in pairs_run.scenes]
-)))
+if IMC2025:
+    print("IMC2025: each dataset's pairs come from retrieval over the whole folder, in the full run below")
+else:
+    pairs_run = run(DATA, OUT, config, WORK, stop_after="pairs")
+    display(Markdown("\\n".join(
+        ["| scene | images | pairs | status |", "|---|---|---|---|"]
+        + [f"| {s.key} | {s.images} | {s.pairs} | {s.status.get('pairs', s.error or '; '.join(s.problems))} |"
+           for s in pairs_run.scenes]
+    )))
 '''
 
 MATCHES_MD = """\
@@ -132,7 +140,7 @@ Matching for the first scene only (its matches are reused by the full run below)
 its pair with the most matches."""
 
 MATCHES = '''\
-demo = next((s for s in layout.scenes if s.image_dir.is_dir() and len(s.names) >= 2), None)
+demo = None if IMC2025 else next((s for s in layout.scenes if s.image_dir.is_dir() and len(s.names) >= 2), None)
 demo_run, demo_pair = None, None
 if demo is None:
     print("no scene with two images: nothing to match")
@@ -167,16 +175,21 @@ time left; a scene that would overrun it gets lower resolution / fewer keypoints
 nearly out of time the cheapest config (low-resolution SIFT). Decisions are logged and tabulated."""
 
 RUN = '''\
-seconds_left = BUDGET_HOURS * 3600 - (time.monotonic() - NOTEBOOK_START)
-budget = TimeBudget(seconds_left, {s.key: len(s.names) for s in layout.scenes})
-if demo_run is not None:
-    budget.record(demo.key, demo_run.total_time)  # its matching was done above: count it in the measured rate
-summary = run(DATA, OUT, config, WORK, plan=budget.plan)
-display(Markdown(summary.table()))
-display(Markdown(budget.table()))
+if IMC2025:  # every dataset clustered into scenes and outliers (no per-scene budget: one scene per dataset)
+    summary = run_imc2025(DATA, OUT, config, WORK)
+    display(Markdown(report(summary, DATA)))
+else:
+    seconds_left = BUDGET_HOURS * 3600 - (time.monotonic() - NOTEBOOK_START)
+    budget = TimeBudget(seconds_left, {s.key: len(s.names) for s in layout.scenes})
+    if demo_run is not None:
+        budget.record(demo.key, demo_run.total_time)  # its matching was done above: count it in the measured rate
+    summary = run(DATA, OUT, config, WORK, plan=budget.plan)
+    display(Markdown(summary.table()))
+    display(Markdown(budget.table()))
+    print(f"{sum(s.registered for s in summary.scenes)}/{sum(s.images for s in summary.scenes)} images registered "
+          f"in {summary.total_time:.0f}s")
 if summary.matcher_fallback:
     print("NOTE:", summary.matcher_fallback)
-print(f"{sum(s.registered for s in summary.scenes)}/{sum(s.images for s in summary.scenes)} images registered in {summary.total_time:.0f}s")
 '''
 
 CAMERAS_MD = """\
@@ -185,28 +198,41 @@ Top-down view (perpendicular to the cameras' mean up direction) of the camera ce
 directions of each scene's best model."""
 
 CAMERAS = '''\
-for res in summary.scenes:
-    if res.poses:
-        picture = PICTURES / f"cameras-{res.key.replace('/', '-')}.png"
-        plot_cameras(res.poses, picture, title=f"{res.key}: {res.registered}/{res.images} registered")
-        display(Image(filename=str(picture)))
-    else:
-        print(f"{res.key}: no model ({res.error or '; '.join(res.problems) or 'no registered images'})")
+if IMC2025:  # the verified pair graph of each dataset, coloured by cluster (outliers grey)
+    for d in summary.datasets:
+        if d.clustering is not None:
+            picture = PICTURES / f"clusters-{d.dataset}.png"
+            draw_dataset_graph(WORK / d.dataset, d.clustering.labels(), picture)
+            display(Image(filename=str(picture)))
+else:
+    for res in summary.scenes:
+        if res.poses:
+            picture = PICTURES / f"cameras-{res.key.replace('/', '-')}.png"
+            plot_cameras(res.poses, picture, title=f"{res.key}: {res.registered}/{res.images} registered")
+            display(Image(filename=str(picture)))
+        else:
+            print(f"{res.key}: no model ({res.error or '; '.join(res.problems) or 'no registered images'})")
 '''
 
 VALIDATE_MD = """\
 ## 5. Check the submission
-Every row of `sample_submission.csv` must be present with a 3x3 rotation and a 3-vector translation."""
+Every row of `sample_submission.csv` must be present with a 3x3 rotation and a 3-vector translation
+(IMC2025: `nan` values for images in no cluster)."""
 
 VALIDATE = '''\
 import csv
 
-expected = (
-    read_sample_submission(layout.sample_submission) if layout.sample_submission
-    else [(r.image_path, r.dataset, r.scene) for r in layout.rows]
-)
+if IMC2025:
+    key_columns = ("image_id", "dataset", "image")
+    expected = [(r.image_id, r.dataset, r.image) for r in layout.rows]
+else:
+    key_columns = ("image_path", "dataset", "scene")
+    expected = (
+        read_sample_submission(layout.sample_submission) if layout.sample_submission
+        else [(r.image_path, r.dataset, r.scene) for r in layout.rows]
+    )
 with open(OUT, newline="", encoding="utf-8") as fh:
-    written = {(r["image_path"], r["dataset"], r["scene"]): r for r in csv.DictReader(fh)}
+    written = {tuple(r[c] for c in key_columns): r for r in csv.DictReader(fh)}
 missing = [key for key in expected if key not in written]
 malformed = [
     key for key, r in written.items()

@@ -1,4 +1,5 @@
 """Finding the scenes of an input folder: Kaggle IMC2023 / IMC2024 layouts or a plain folder of images.
+IMC2025 flat folders are recognised here (``imc2025_split``) and read by :mod:`pipeline.imc2025.layout`.
 
 The result lists every scene with its image folder and the submission rows it must produce; when
 ``DIR/sample_submission.csv`` exists it decides the rows and their order.
@@ -106,7 +107,8 @@ def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
             reader = csv.DictReader(fh)
             columns = reader.fieldnames or []
             if "image_id" in columns and "image" in columns:
-                raise LayoutError(f"{path}: this is an IMC2025 sample submission (image_id, image columns); IMC2025 is not supported yet")
+                raise LayoutError(f"{path}: this is an IMC2025 sample submission (image_id, image columns), but the images "
+                                  "are not in the IMC2025 layout (train/ or test/<dataset>/<images>)")
             missing = [c for c in ("image_path", "dataset", "scene") if c not in columns]
             if missing:
                 raise LayoutError(
@@ -152,6 +154,17 @@ def _choose_split(root: Path, split: str | None, sample: Path | None) -> str:
     return splits[0]
 
 
+def imc2025_split(root: str | Path, split: str | None = None) -> str | None:
+    """The split of ``root`` that holds IMC2025 flat folders (``split`` forces one), or None when ``root``
+    is another layout (or none: ``detect_layout`` says why); a forced split that is missing raises LayoutError."""
+    root = Path(root)
+    if not (root / "train").is_dir() and not (root / "test").is_dir():
+        return None
+    sample = root / "sample_submission.csv"
+    chosen = _choose_split(root, split, sample if sample.is_file() else None)
+    return chosen if _split_kind(root / chosen) == "imc2025" else None
+
+
 def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] | None = None) -> DataLayout:
     """Detect the layout of ``root`` and list its scenes and expected submission rows.
 
@@ -174,8 +187,8 @@ def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] 
             )
         if kind == "imc2025":
             raise LayoutError(
-                f"{root / split}: looks like the IMC2025 layout ({split}/<dataset>/*.png, scenes mixed in flat "
-                "folders); IMC2025 scene clustering is not supported yet (planned)"
+                f"{root / split}: IMC2025 layout ({split}/<dataset>/*.png, scenes mixed in flat folders): it is "
+                "reconstructed by pipeline.imc2025 (python -m pipeline reconstruct routes it there), not per scene"
             )
         found = _scene_dirs(root / split, kind)
         layout = _build(kind, root, split, found, sample)

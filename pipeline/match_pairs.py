@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from pipeline.cache import stage_key
 from pipeline.images import ImageError, read_image
-from pipeline.io.matches_h5 import MatchesWriter
+from pipeline.io.matches_h5 import MatchesWriter, pair_identity
 from pipeline.io.pairs_file import Pair
 from pipeline.matchers.base import FeatureMatcher, Matcher
 
@@ -51,11 +51,6 @@ def output_name(matcher: Matcher) -> str:
     return f"matches-{matcher.name}-{stage_key(matcher.signature())}.h5"
 
 
-def pair_identity(identities: dict[str, str] | None, a: str, b: str) -> str | None:
-    """The identity mark of one pair: its two images' content identities."""
-    return None if identities is None else f"{identities.get(a)}|{identities.get(b)}"
-
-
 def run(
     matcher: Matcher, image_dir: Path, pairs: list[Pair], out: Path,
     identities: dict[str, str] | None = None, cache_size: int = 64,
@@ -71,10 +66,7 @@ def run(
     cache = _ImageCache(image_dir, matcher, cache_size)
     finished = False
     try:
-        todo = [p for p in pairs if not writer.done(*p, pair_identity(identities, *p))]
-        counts["resumed"] = len(pairs) - len(todo)
-        if counts["resumed"] and todo:
-            logger.info("resuming: %d of %d pairs already matched", counts["resumed"], len(pairs))
+        todo = writer.todo(pairs, identities, counts)
         for a, b in tqdm(todo, desc="match", unit="pair", leave=False):
             try:
                 ia, ib = cache.get(a), cache.get(b)

@@ -96,7 +96,15 @@ def _collect_pairs(s: SceneRun, out: Path, result: SceneResult) -> None:
 
 
 def _compute_matches(s: SceneRun, out: Path) -> dict:
-    counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.identities)
+    if s.config["run"]["executor"] == "ray":
+        from pipeline import ray_matching  # imports ray: only when asked for
+
+        # the matcher in use (SIFT after a TopicFM fallback), so the actors build the same one
+        conf = {**s.config["matcher"], "name": s.matcher.name}
+        counts = ray_matching.run(conf, s.scene.image_dir, s.pairs, out, s.identities, s.config["run"]["ray"],
+                                  signature=s.matcher.signature())
+    else:
+        counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.identities)
     return {"counts": counts}
 
 
@@ -128,43 +136,32 @@ def _compute_mapping(s: SceneRun, out: Path) -> dict:
         return {"models": {}}
     models = mapping.run(s.config["mapping"], s.paths["database"], s.scene.image_dir, out)
     info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values()))}
-    doubt = _doubtful(s, models)
-    if doubt and s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups):
-        info["fallback"] = _map_per_image(s, out, models, doubt)
+    if s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups):
+        info["fallback"] = _check_grouping(s, out, models)
     return info
 
 
-def _doubtful(s: SceneRun, models: mapping.Models) -> str | None:
-    """Why a grouped-camera model is doubtful (unregistered images, several models, a high error), or None."""
-    registered, neg_error = mapping.model_score(models)
-    if registered < len(s.names):
-        return f"{registered}/{len(s.names)} images registered"
-    if len(models) > 1:
-        return f"{len(models)} models"
-    if -neg_error > float(s.config["cameras"]["fallback_max_reproj_px"]):
-        return f"mean reprojection error {-neg_error:.2f} px"
-    return None
-
-
-def _map_per_image(s: SceneRun, out: Path, models: mapping.Models, doubt: str) -> dict:
-    """The camera fallback: map again with one camera per image; keep that model only if it registers
-    more images, or as many with a lower mean reprojection error. Returns what was decided."""
+def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
+    """The camera fallback: map again with one camera per image and keep that model when the grouped
+    one registers fewer images, or its mean reprojection error exceeds ``cameras.fallback_error_ratio``
+    times the per-image one (cameras wrongly shared: e.g. two lenses of one image size without EXIF)."""
     alt_db, alt_out = s.work / "database-per-image.db", s.work / "sparse-per-image"
     per_image = {n: i for i, n in enumerate(s.names)}
     database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs, alt_db)
     alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out)
-    grouped_score, alt_score = mapping.model_score(models), mapping.model_score(alt)
-    keep = alt_score > grouped_score
-    logger.info("%s: grouped cameras doubtful (%s): per-image cameras give %d images at %.2f px vs %d at %.2f px: %s",
-                s.scene.key, doubt, alt_score[0], -alt_score[1], grouped_score[0], -grouped_score[1],
-                "kept per-image" if keep else "kept grouped")
+    (n_grouped, neg_grouped), (n_alt, neg_alt) = mapping.model_score(models), mapping.model_score(alt)
+    ratio = float(s.config["cameras"]["fallback_error_ratio"])
+    keep = n_alt > n_grouped or (n_alt == n_grouped and -neg_grouped > ratio * -neg_alt)
+    logger.info("%s: grouped cameras: %d images at %.3f px; per-image cameras: %d images at %.3f px: kept %s",
+                s.scene.key, n_grouped, -neg_grouped, n_alt, -neg_alt, "per-image" if keep else "grouped")
     if keep:
         shutil.rmtree(out)
         alt_out.rename(out)
     else:
         shutil.rmtree(alt_out)
     alt_db.unlink()
-    return {"doubt": doubt, "kept": "per_image" if keep else "grouped"}
+    return {"grouped": [n_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, round(-neg_alt, 4)],
+            "kept": "per_image" if keep else "grouped"}
 
 
 def _collect_models(s: SceneRun, out: Path, result: SceneResult) -> None:
@@ -281,6 +278,19 @@ def _write_manifest(s: SceneRun, result: SceneResult) -> None:
     write_text_atomic(s.work / "stages.json", json.dumps(manifest, indent=1, sort_keys=True))
 
 
+def start_run(config: dict, work: Path) -> MatcherProvider:
+    """What every run does first: the work folder and its saved config, seeds, pycolmap's log level,
+    and the matcher (unusable weights are an error here, before any scene; a missing file falls back
+    to SIFT)."""
+    work.mkdir(parents=True, exist_ok=True)
+    save_config(config, work / "config.yaml")
+    seed_everything(int(config["run"]["seed"]))
+    set_colmap_log_level(int(config["run"]["colmap_log_level"]))
+    matchers = MatcherProvider(config)
+    matchers.get()
+    return matchers
+
+
 def run(
     data: str | Path,
     out: str | Path,
@@ -304,12 +314,7 @@ def run(
     work, out = Path(work), Path(out)
     layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
     logger.info("found %s", layout.describe())
-    work.mkdir(parents=True, exist_ok=True)
-    save_config(config, work / "config.yaml")
-    seed_everything(int(config["run"]["seed"]))
-    set_colmap_log_level(int(config["run"]["colmap_log_level"]))
-    matchers = MatcherProvider(config)
-    matchers.get()  # unusable weights are an error now, before any scene (a missing file falls back to SIFT)
+    matchers = start_run(config, work)
     poses: dict[tuple[str, str, str], Pose] = {} if fresh else read_previous_submission(out, layout.rows)
     if poses:
         logger.info("%s: keeping its %d registered row(s) until their scenes are redone (--fresh to start over)",

@@ -9,10 +9,11 @@ from pathlib import Path
 from pipeline.config import ConfigError, load_config
 from pipeline.evaluate import evaluate
 from pipeline.failures import Interrupted, fatal_io_error
-from pipeline.layout import LayoutError
+from pipeline.imc2025.run import Imc2025Summary, report, run_imc2025
+from pipeline.layout import LayoutError, imc2025_split
 from pipeline.matchers.provider import WeightsError
 from pipeline.reconstruct import run
-from pipeline.summary import STAGES
+from pipeline.summary import STAGES, RunSummary
 from pipeline.synth import make_scene
 
 logger = logging.getLogger(__name__)
@@ -71,7 +72,11 @@ def cli(argv: list[str]) -> int:
             logger.error("--work %s: is a file, not a folder", args.work)
             return 1
         data = args.data if args.data is not None else default_data(args.work)
-        summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after, fresh=args.fresh)
+        if imc2025_split(data, args.split):
+            summary: RunSummary | Imc2025Summary = run_imc2025(data, args.out, config, args.work, args.scenes, args.split,
+                                                              args.stop_after, fresh=args.fresh)
+        else:
+            summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after, fresh=args.fresh)
     except (ConfigError, LayoutError, WeightsError) as exc:
         logger.error("%s", exc)
         return 2
@@ -87,6 +92,9 @@ def cli(argv: list[str]) -> int:
             raise
         logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, args.out, args.work)
         return 1
+    if isinstance(summary, Imc2025Summary):
+        print(report(summary, data))
+        return 0
     print(summary.table())
     if summary.matcher_fallback:
         print(f"\nNOTE: {summary.matcher_fallback}")

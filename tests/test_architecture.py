@@ -6,6 +6,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 PACKAGE = Path(__file__).resolve().parents[1] / "pipeline"
 STAGE_MODULES = {"pipeline.pairs", "pipeline.match_pairs", "pipeline.keypoints", "pipeline.verification",
                  "pipeline.database", "pipeline.mapping"}
@@ -90,3 +92,29 @@ def test_every_module_imports_cleanly_in_a_fresh_interpreter() -> None:
     code = f"import importlib\nfor n in {names!r}:\n    importlib.import_module(n)\n"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=PACKAGE.parent)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_every_package_is_listed_for_the_wheel() -> None:
+    import tomllib
+
+    listed = set(tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {module_name(p.parent / "__init__.py") for p in PACKAGE.rglob("__init__.py")}
+    assert found | {"pipeline.configs"} == listed
+
+
+@pytest.mark.slow
+def test_the_wheel_ships_the_default_config(tmp_path) -> None:
+    """An installed wheel (as on Kaggle) finds configs/default.yaml inside the package."""
+    import subprocess
+    import sys
+
+    subprocess.run([sys.executable, "-m", "pip", "wheel", str(PACKAGE.parent), "--no-deps", "-q", "-w", str(tmp_path)],
+                   check=True, capture_output=True)
+    (wheel,) = tmp_path.glob("*.whl")
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(tmp_path / "site"), str(wheel)],
+                   check=True, capture_output=True)
+    code = "from pipeline.config import CONFIG_DIR, load_config; load_config('kaggle.yaml'); print(CONFIG_DIR)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={"PYTHONPATH": str(tmp_path / "site"), "PATH": "/usr/bin:/bin"})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == str(tmp_path / "site" / "pipeline" / "configs")

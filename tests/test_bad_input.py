@@ -14,6 +14,8 @@ from pipeline.config import load_config
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
 
+pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
+
 
 def fast_config() -> dict:
     return load_config("configs/fast_cpu.yaml", ["matcher.sift.max_keypoints=2000"])

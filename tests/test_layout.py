@@ -55,9 +55,9 @@ def test_folder_with_an_images_subfolder(tmp_path: Path) -> None:
         assert not layout.scenes[0].problems
 
 
-def test_imc2025_flat_layout_is_refused_with_a_reason(tmp_path: Path) -> None:
+def test_imc2025_flat_layout_is_left_to_the_imc2025_package(tmp_path: Path) -> None:
     _img(tmp_path / "train" / "amy_gardens" / "a.png")
-    with pytest.raises(LayoutError, match="IMC2025.*not supported yet"):
+    with pytest.raises(LayoutError, match="IMC2025 layout.*reconstructed by pipeline.imc2025"):
         detect_layout(tmp_path)
 
 

@@ -139,3 +139,42 @@ def test_top_down_view_is_perpendicular_to_the_cameras_up_direction(kaggle: Path
     assert np.allclose(centres[0], -scene.R[names[0]].T @ scene.t[names[0]])
     assert np.all(np.einsum("ij,ij->i", views, -centres) > 0)  # every camera looks towards the tower at the origin
     assert plot_cameras(poses, kaggle / "gt-cameras.png").stat().st_size > 10_000
+
+
+@pytest.fixture(scope="module")
+def executed_imc2025(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, nbformat.NotebookNode]:
+    """The notebook run on a synthetic IMC2025 competition folder (flat mixed dataset, sample submission)."""
+    from pipeline.synth import make_imc2025
+
+    root = tmp_path_factory.mktemp("kaggle2025")
+    competition = root / "kaggle" / "input" / "image-matching-challenge-2025"
+    make_imc2025(competition, n_scenes=2, n_distractors=3, images_per_scene=6, seed=0, sample_submission=True)
+    (root / "kaggle" / "working").mkdir()
+    env = {
+        "PIPELINE_KAGGLE_INPUT": str(root / "kaggle" / "input"), "PIPELINE_WHEELS": str(root / "no-wheelhouse"),
+        "PIPELINE_REPO": str(REPO), "PIPELINE_CONFIG": str(REPO / "configs" / "fast_cpu.yaml"), "PIPELINE_MATCHER": "sift",
+        "PIPELINE_OVERRIDES": "matcher.sift.max_keypoints=2000", "PIPELINE_WORK": str(root / "work"),
+        "PIPELINE_OUT": str(root / "kaggle" / "working" / "submission.csv"), "PIPELINE_BUDGET_HOURS": "1",
+    }
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in env.items():
+            mp.setenv(key, value)
+        for key in ("PIPELINE_DATA", "PIPELINE_WEIGHTS", "PIPELINE_PICTURES"):
+            mp.delenv(key, raising=False)
+        nb = nbformat.read(NOTEBOOK, as_version=4)
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(root)}}).execute()
+    return root, nb
+
+
+def test_imc2025_data_runs_through_the_notebook(executed_imc2025) -> None:
+    root, nb = executed_imc2025
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert not [o for c in code for o in c.outputs if o.output_type == "error"]
+    competition = root / "kaggle" / "input" / "image-matching-challenge-2025"
+    out = root / "kaggle" / "working" / "submission.csv"
+    result = evaluate(competition / "train" / "train_labels.csv", competition / "train" / "train_thresholds.csv", out,
+                      metric="imc2025")
+    assert result["mean"] >= 0.9, result
+    cells = {c.id: c for c in nb.cells}
+    assert "rows present and well-formed" in _text(cells["validate"])
+    assert any("image/png" in o.get("data", {}) for o in cells["cameras"].outputs)  # the cluster graph

@@ -61,6 +61,7 @@ def image_dir(root: Path) -> Path:
     return root / "train" / "synthetic" / "box-scene" / "images"
 
 
+@pytest.mark.slow
 def test_any_file_name_works_in_every_stage(scene8: Path, tmp_path: Path) -> None:
     folder = tmp_path / "photos"
     folder.mkdir()
@@ -98,6 +99,7 @@ def _weights_run(scene8: Path, tmp_path: Path, weights: Path, *more: str) -> sub
                "--matcher", "topicfm", "--set", f"matcher.topicfm.weights={weights}", *more)
 
 
+@pytest.mark.slow
 def test_unreadable_weights_are_an_error_naming_the_file(scene8: Path, tmp_path: Path) -> None:
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
@@ -129,6 +131,7 @@ def test_pickled_checkpoints_need_the_opt_in(tmp_path: Path) -> None:
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), model.state_dict().values()))
 
 
+@pytest.mark.slow
 def test_a_replaced_image_rematches_exactly_its_pairs(scene8: Path, tmp_path: Path) -> None:
     root = copy_data(scene8, tmp_path)
     out, work = tmp_path / "sub.csv", tmp_path / "work"
@@ -145,6 +148,7 @@ def test_a_replaced_image_rematches_exactly_its_pairs(scene8: Path, tmp_path: Pa
     assert second.registered == 8
 
 
+@pytest.mark.slow
 def test_a_resized_image_recomputes_everything_after_it(scene8: Path, tmp_path: Path) -> None:
     root = copy_data(scene8, tmp_path)
     out, work = tmp_path / "sub.csv", tmp_path / "work"
@@ -168,6 +172,7 @@ def _wait_for(predicate, timeout: float = 120.0) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_ctrl_c_in_a_rerun_keeps_every_earlier_row_and_says_how_to_resume(scene8: Path, tmp_path: Path) -> None:
     root = copy_data(scene8, tmp_path)
     out, work = tmp_path / "sub.csv", tmp_path / "work"
@@ -194,6 +199,7 @@ def test_ctrl_c_in_a_rerun_keeps_every_earlier_row_and_says_how_to_resume(scene8
     assert again.returncode == 0 and len(registered_rows(out)) == 8
 
 
+@pytest.mark.slow
 def test_a_failing_scene_keeps_its_earlier_rows(scene8: Path, tmp_path: Path) -> None:
     root = copy_data(scene8, tmp_path)
     out, work = tmp_path / "sub.csv", tmp_path / "work"
@@ -230,6 +236,7 @@ def mounts():
         subprocess.run(["umount", "-l", str(path)], capture_output=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where, size", [("work", "300k"), ("work", "1300k"), ("out", "1k")])
 def test_a_full_disk_is_one_line_exit_1_no_segfault_and_no_lost_rows(where: str, size: str, scene8: Path, tmp_path: Path,
                                                                       mounts) -> None:
@@ -257,6 +264,7 @@ def test_read_only_out_folder_is_one_line(scene8: Path, tmp_path: Path, mounts) 
     assert str(disk) in proc.stderr
 
 
+@pytest.mark.slow
 def test_duplicate_sample_rows_tiny_images_and_exif_orientation_are_reported(scene8: Path, tmp_path: Path,
                                                                             caplog: pytest.LogCaptureFixture) -> None:
     from PIL import Image

@@ -31,11 +31,12 @@ def reference(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.85, mutual: bool 
 
 
 def assert_same_matches(got, want) -> None:
-    """Identical index pairs and confidences.
+    """Identical index pairs; confidences equal up to the last bits of the similarities.
 
-    Confidences are bit-identical where the exact re-scoring reproduces the BLAS kernel of the full
-    product (MKL, measured); elsewhere a summation order may differ in the last bits of a
-    similarity, which ``1 - ratio`` amplifies near identical descriptors (distance ~0).
+    The exact re-scoring uses the BLAS kernel of the full product and nearly always reproduces its
+    entries bit for bit (see ``_exact_dots``), but MKL does not promise it (no conditional numerical
+    reproducibility), and ``1 - ratio`` amplifies a last-bit difference near identical descriptors
+    (distance ~0), hence the loose tolerance.
     """
     i0, i1, conf = got
     r0, r1, rconf = want
@@ -43,10 +44,7 @@ def assert_same_matches(got, want) -> None:
     np.testing.assert_array_equal(i0, r0)
     np.testing.assert_array_equal(i1, r1)
     assert conf.dtype == np.float32
-    if torch.backends.mkl.is_available():
-        np.testing.assert_array_equal(conf, rconf)
-    else:
-        np.testing.assert_allclose(conf, rconf, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(conf, rconf, rtol=0, atol=1e-3)
 
 
 def planted(n0: int, n1: int, seed: int, signed: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +84,54 @@ def test_random_descriptors_match_reference(n0, n1, seed, signed, mutual, ratio)
     want = reference(d0, d1, ratio, mutual)
     assert 50 < len(want[0]) < min(n0, n1)  # the ratio test keeps some, rejects others
     assert_same_matches(match_descriptors(d0, d1, ratio, mutual, small_product=0), want)
+
+
+def near_ties(n: int = 300, k: int = 20, seed: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Signed descriptors built so that bf16 reorders exact near-ties on both sides: each row of d0
+    has a true match (similarity ~0.97) and ``k`` distractors within 0.004 of 0.8 (the second
+    nearest); each true match also has ``k // 4`` competing rows within 0.004 of its own 0.97."""
+    rng = np.random.default_rng(seed)
+
+    def unit(a: np.ndarray) -> np.ndarray:
+        return a / np.linalg.norm(a, axis=-1, keepdims=True)
+
+    def around(v: np.ndarray, sim: float, m: int) -> np.ndarray:
+        u = rng.standard_normal((m, v.size))
+        u = unit(u - (u @ v)[:, None] * v)
+        s = sim - rng.uniform(0.0, 0.004, (m, 1))
+        return s * v + np.sqrt(1.0 - s * s) * u
+
+    x = unit(rng.standard_normal((n, 128)))
+    true = np.stack([around(v, 0.97, 1)[0] for v in x])
+    d1 = np.concatenate([true, *(around(v, 0.8, k) for v in x)])
+    d0 = np.concatenate([x, *(around(t, 0.97, k // 4) for t in true)])
+    return d0.astype(np.float32), d1.astype(np.float32)
+
+
+def test_near_ties_match_reference() -> None:
+    d0, d1 = near_ties()
+    want = reference(d0, d1)
+    assert 100 < len(want[0]) < len(d0)  # competitors take some columns from the true rows
+    assert_same_matches(match_descriptors(d0, d1, 0.85, True, small_product=0), want)
+
+
+def test_nothing_kept_and_one_chunk_plus_one_column() -> None:
+    d0, d1 = planted(600, 129, 7)  # N1 = _CHUNK + 1: the last chunk holds one real column
+    assert_same_matches(match_descriptors(d0, d1, 0.85, True, small_product=0), reference(d0, d1))
+    want = reference(d0, d1, 0.01)
+    assert 0 < len(want[0]) < 10  # near-copies only
+    assert_same_matches(match_descriptors(d0, d1, 0.01, True, small_product=0), want)
+    got = match_descriptors(d0, d1, 0.0, True, small_product=0)  # every row hopeless: no candidates
+    assert len(got[0]) == 0 and got[2].dtype == np.float32
+
+
+def test_bf16_product_rounds_to_nearest() -> None:
+    """The candidate bounds assume the bf16 product is its float32 accumulation rounded to nearest."""
+    d0, d1 = planted(500, 400, 8, signed=True)
+    xb = torch.nn.functional.normalize(torch.from_numpy(d0), dim=1).bfloat16()
+    yb = torch.nn.functional.normalize(torch.from_numpy(d1), dim=1).bfloat16()
+    nearest = (xb.float() @ yb.float().T).bfloat16()  # differs only where accumulation order flips it
+    assert float(((xb @ yb.T) == nearest).float().mean()) > 0.999
 
 
 def test_small_inputs_take_the_plain_path() -> None:
@@ -177,9 +223,13 @@ def test_deterministic_and_thread_independent(sift_pair) -> None:
         torch.set_num_threads(1)
         one = [SiftMatcher().match_features(f0, f1) for _ in range(2)]
         torch.set_num_threads(2)
-        two = SiftMatcher().match_features(f0, f1)
+        two = SiftMatcher().match_features(f0, f1)  # runs with 1 thread, restores 2
+        assert torch.get_num_threads() == 2
+        d0, d1 = f0.descriptors, f1.descriptors
+        two_threads = match_descriptors(d0, d1, 0.85, True, threads=None)
     finally:
         torch.set_num_threads(threads)
     for other in (one[1], two):
         for key in ("keypoints0", "keypoints1", "confidence"):
             np.testing.assert_array_equal(one[0][key], other[key])
+    assert_same_matches(two_threads, reference(d0, d1))

@@ -163,6 +163,7 @@ def test_layout_and_csv_columns(scene12: synth.SynthScene) -> None:
     assert (K[0, 2], K[1, 2]) == (319.5, 239.5)  # image centre with integer pixel centres
 
 
+@pytest.mark.slow
 def test_other_scenes_rows_are_kept(tmp_path: Path) -> None:
     synth.make_scene(tmp_path, n_images=3, size=(96, 64), scene="a")
     synth.make_scene(tmp_path, n_images=2, size=(96, 64), scene="b")

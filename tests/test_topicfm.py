@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from types import SimpleNamespace
@@ -10,11 +11,15 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from safetensors.torch import load_file
 
+import pipeline.matchers.topicfm as topicfm_matcher
 from pipeline.matchers import load_matcher
-from pipeline.matchers.topicfm import network_size
+from pipeline.matchers.topicfm import network_size, resolve_precision
 from pipeline.topicfm import CheckpointMismatchError, WeightsNotFoundError, load_topicfm, save_topic_picture
+from pipeline.topicfm.coarse_matching import chunked_mutual_matches, dual_softmax_matrix, matches_from_matrix
+from pipeline.topicfm.fine_matching import crop_windows, windows_from_padded
 from pipeline.topicfm.model import TopicFM, default_conf, expected_state_dict_shapes
 
 VARIANTS = ("fast", "plus")
@@ -214,3 +219,161 @@ def test_image_topics_and_topic_picture(topicfm_fixtures: Path, fixture_runs: di
     picture = cv2.imread(str(tmp_path / "topics.png"))
     assert picture.shape == (240, 640, 3)
     assert not np.array_equal(picture[..., 0], picture[..., 1])  # tinted, not gray
+
+
+# --- Inference optimisations: fused BatchNorm + channels_last, fine map on demand, bf16, topics on demand.
+
+
+def _fixture_model(fixtures: Path, manifest: dict, variant: str) -> tuple[TopicFM, dict]:
+    model = load_topicfm(_small_weights(fixtures, variant), variant)
+    model.conf["match"]["thr"] = manifest[f"topicfm_{variant}"]["coarse_threshold"]
+    return model, load_file(str(fixtures / f"topicfm_{variant}_small_io.safetensors"))
+
+
+def _randomise_batch_norms(model: TopicFM, seed: int = 0) -> None:
+    """Non-trivial running statistics and affine parameters, so that folding has something to fold."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(torch.randn(n, generator=gen) * 0.2)
+                m.running_var.copy_(torch.rand(n, generator=gen) * 1.5 + 0.25)
+                m.weight.copy_(torch.rand(n, generator=gen) + 0.5)
+                m.bias.copy_(torch.randn(n, generator=gen) * 0.1)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_fused_channels_last_model_equals_raw_model(topicfm_fixtures: Path, manifest: dict, variant: str) -> None:
+    model, io = _fixture_model(topicfm_fixtures, manifest, variant)
+    _randomise_batch_norms(model)
+    keys = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    prepared = copy.deepcopy(model).prepare_for_inference()
+    # The checkpoint layout is untouched: the folded weights are not part of the state dict.
+    assert {k: tuple(v.shape) for k, v in prepared.state_dict().items()} == keys
+    with torch.inference_mode():
+        (c_raw, f_raw), (c_fused, f_fused) = model.backbone(io["image0"]), prepared.backbone(io["image0"])
+        assert f_fused.is_contiguous(memory_format=torch.channels_last)
+        for raw, fused in ((c_raw, c_fused), (f_raw, f_fused)):
+            assert float((fused - raw).norm() / raw.norm()) < 1e-5
+            torch.testing.assert_close(fused, raw, atol=5e-5, rtol=0)
+        data = {"image0": io["image0"], "image1": io["image1"]}
+        ref, out = model(data, chunk_size=100), prepared(data, chunk_size=100)
+    assert torch.equal(out["i_ids"], ref["i_ids"]) and torch.equal(out["j_ids"], ref["j_ids"])
+    # Measured 2.2e-4 / 5.9e-4 px and 6e-5 / 1.7e-4 (fast / plus): float rounding through the fine softmaxes.
+    torch.testing.assert_close(out["mkpts0_f"], ref["mkpts0_f"], atol=2e-3, rtol=0)
+    torch.testing.assert_close(out["mkpts1_f"], ref["mkpts1_f"], atol=2e-3, rtol=0)
+    torch.testing.assert_close(out["mconf"], ref["mconf"], atol=5e-4, rtol=0)
+
+
+def test_loading_weights_drops_folded_batch_norm(topicfm_fixtures: Path, manifest: dict) -> None:
+    model, io = _fixture_model(topicfm_fixtures, manifest, "fast")
+    other = copy.deepcopy(model)
+    _randomise_batch_norms(other, seed=1)
+    prepared = copy.deepcopy(model).prepare_for_inference()
+    prepared.load_state_dict(other.state_dict(), strict=True)  # strict, same keys as the checkpoint
+    with torch.inference_mode():
+        expected, got = other.backbone(io["image0"]), prepared.backbone(io["image0"])
+    torch.testing.assert_close(got[1], expected[1], atol=5e-5, rtol=0)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_fine_map_on_demand_equals_whole_map(topicfm_fixtures: Path, manifest: dict, variant: str) -> None:
+    model, io = _fixture_model(topicfm_fixtures, manifest, variant)
+    _randomise_batch_norms(model)
+    with torch.inference_mode():
+        _, pyramid = model.backbone.encode(io["image0"])
+        whole = model.backbone.decode_fine(pyramid)[0]
+        hf, wf = whole.shape[1:]
+        ids = torch.arange(0, (hf // 4) * (wf // 4), 3)  # every third cell, borders included
+        need = model.backbone.window_tiles(ids, wf // 4, (hf, wf), 4, 5)
+        tiled = windows_from_padded(model.backbone.fine_map_tiles(pyramid, need, 2), ids, wf // 4, 4, 5, 2)
+        torch.testing.assert_close(tiled, crop_windows(whole, ids, wf // 4, 4, 5), atol=2e-5, rtol=0)
+        data = {"image0": io["image0"], "image1": io["image1"]}
+        model.sparse_fine_max_share = 0.0
+        ref = model(data, chunk_size=100)
+        model.sparse_fine_max_share = 1.0
+        out = model(data, chunk_size=100)
+    assert torch.equal(out["i_ids"], ref["i_ids"])
+    torch.testing.assert_close(out["mkpts0_f"], ref["mkpts0_f"], atol=2e-3, rtol=0)
+    torch.testing.assert_close(out["mkpts1_f"], ref["mkpts1_f"], atol=2e-3, rtol=0)
+
+
+def test_crop_windows_equals_authors_unfold() -> None:
+    gen = torch.Generator().manual_seed(0)
+    feat = torch.randn(8, 24, 32, generator=gen)
+    ids = torch.arange(6 * 8)
+    unfolded = F.unfold(feat[None], 5, stride=4, padding=2)  # the authors' way: (1, C*25, L)
+    expected = unfolded[0].view(8, 25, -1)[..., ids].permute(2, 1, 0)
+    assert torch.equal(crop_windows(feat, ids, 8, 4, 5), expected)
+    assert torch.equal(crop_windows(feat[None].contiguous(memory_format=torch.channels_last)[0], ids, 8, 4, 5), expected)
+
+
+def test_one_exp_logsumexp_falls_back_on_wide_similarities() -> None:
+    gen = torch.Generator().manual_seed(0)
+    f0, f1 = torch.randn(300, 64, generator=gen), torch.randn(280, 64, generator=gen)
+    f1[:140] = f0[:140] + 0.1 * torch.randn(140, 64, generator=gen)
+    for scale in (1.0, 12.0):  # x12: similarities spread over hundreds, exp underflows without the fallback
+        a, b = f0 * scale, f1 * scale
+        full = matches_from_matrix(dual_softmax_matrix(a, b), 0.01, 1, (15, 20), (14, 20))
+        chunked = chunked_mutual_matches(a, b, 0.01, 1, (15, 20), (14, 20), chunk=64)
+        assert full[0].numel() > 0
+        assert sorted(zip(full[0].tolist(), full[1].tolist())) == sorted(zip(chunked[0].tolist(), chunked[1].tolist()))
+        torch.testing.assert_close(chunked[2].sort().values, full[2].sort().values, atol=1e-4, rtol=0)
+
+
+# bf16 against fp32 on the fixture pair, measured with bench/bench_topicfm.py --agreement (fused model both):
+# fast kept 95.7% of the coarse matches, refined keypoints moved by median 0.020 / p99 1.2 / max 3.0 px;
+# plus (its coarse transformer stays fp32) 95.0%, median 0.056 / p99 2.7 / max 4.0 px. Bounds a little above.
+BF16_BOUNDS = {"fast": (0.93, 0.04, 4.0), "plus": (0.93, 0.1, 5.0)}  # min share, max median px, max px
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_bf16_agrees_with_fp32_on_fixture(topicfm_fixtures: Path, manifest: dict, variant: str) -> None:
+    model, io = _fixture_model(topicfm_fixtures, manifest, variant)
+    model.prepare_for_inference()
+    data = {"image0": io["image0"], "image1": io["image1"]}
+    with torch.inference_mode():
+        ref = model(data, with_topics=False)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(data, with_topics=False)
+    index = {(i, j): n for n, (i, j) in enumerate(zip(ref["i_ids"].tolist(), ref["j_ids"].tolist()))}
+    pairs = [(index[(i, j)], n) for n, (i, j) in enumerate(zip(out["i_ids"].tolist(), out["j_ids"].tolist())) if (i, j) in index]
+    min_share, max_median, max_px = BF16_BOUNDS[variant]
+    assert len(pairs) >= min_share * len(index)
+    a, b = torch.tensor(pairs).T
+    dist = torch.cat([(ref[k][a] - out[k][b]).norm(dim=1) for k in ("mkpts0_f", "mkpts1_f")])
+    assert float(dist.median()) <= max_median and float(dist.max()) <= max_px
+    assert out["mkpts0_f"].dtype == torch.float32 and out["mconf"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_topic_maps_only_when_asked(topicfm_fixtures: Path, manifest: dict, variant: str) -> None:
+    model, io = _fixture_model(topicfm_fixtures, manifest, variant)
+    data = {"image0": io["image0"], "image1": io["image1"]}
+    with torch.inference_mode():
+        with_topics, without = model(data), model(data, with_topics=False)
+    assert "topic_probs0" in with_topics and "topic_probs0" not in without and "topic_probs1" not in without
+    assert torch.equal(with_topics["mkpts0_f"], without["mkpts0_f"])
+    matcher = load_matcher("topicfm", weights=str(_small_weights(topicfm_fixtures, variant)), variant=variant, max_size=None)
+    image0 = (io["image0"][0, 0] * 255).round().byte().numpy()
+    assert not {"topics0", "topics1", "topic_theta0", "topic_theta1"} & set(matcher.match(image0, image0))
+    assert {"topics0", "topics1", "topic_theta0", "topic_theta1"} <= set(matcher.match(image0, image0, with_topics=True))
+
+
+def test_precision_setting(topicfm_fixtures: Path, monkeypatch) -> None:
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(topicfm_matcher, "cpu_has_bf16", lambda: True)
+    assert resolve_precision("auto", cpu, True) == "bf16"
+    monkeypatch.setattr(topicfm_matcher, "cpu_has_bf16", lambda: False)
+    assert resolve_precision("auto", cpu, True) == "fp32"
+    assert resolve_precision("auto", cuda, True) == "fp16" and resolve_precision("auto", cuda, False) == "fp32"
+    assert resolve_precision("bf16", cpu, True) == "bf16" and resolve_precision("fp32", cuda, True) == "fp32"
+    with pytest.raises(ValueError, match="fp32, bf16, auto"):
+        resolve_precision("fp8", cpu, True)
+    weights = str(_small_weights(topicfm_fixtures, "fast"))
+    fp32 = load_matcher("topicfm", weights=weights, device="cpu", precision="fp32")
+    bf16 = load_matcher("topicfm", weights=weights, device="cpu", precision="bf16")
+    assert fp32.signature()["precision"] == "fp32" and bf16.signature()["precision"] == "bf16"
+    assert fp32.signature() != bf16.signature()  # different cache keys
+    assert all(m.model.backbone.layer0.fused for m in (fp32, bf16))  # prepared for inference by the matcher

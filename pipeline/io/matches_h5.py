@@ -26,6 +26,11 @@ MATCH_KEYS = ("keypoints0", "keypoints1", "confidence")
 SPACE_MARGIN = 1 << 20  # bytes kept free for HDF5's own metadata
 
 
+def pair_identity(identities: dict[str, str] | None, a: str, b: str) -> str | None:
+    """The identity mark of one pair: its two images' content identities (None: not checked)."""
+    return None if identities is None else f"{identities.get(a)}|{identities.get(b)}"
+
+
 def empty_matches() -> dict[str, np.ndarray]:
     """The matches of a pair with none."""
     return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),
@@ -72,6 +77,14 @@ class MatchesWriter:
     def done(self, a: str, b: str, identity: str | None = None) -> bool:
         """True when pair (a, b) is already in the file for these image identities."""
         return pair_done(self.fh, a, b, identity)
+
+    def todo(self, pairs: list[Pair], identities: dict[str, str] | None, counts: dict[str, int]) -> list[Pair]:
+        """The pairs still to match (not in the file for these image identities); counts the others as resumed."""
+        left = [(a, b) for a, b in pairs if not self.done(a, b, pair_identity(identities, a, b))]
+        counts["resumed"] = len(pairs) - len(left)
+        if counts["resumed"] and left:
+            logger.info("resuming: %d of %d pairs already matched", counts["resumed"], len(pairs))
+        return left
 
     def write(self, a: str, b: str, matches: dict[str, np.ndarray], identity: str | None = None) -> None:
         """Write one pair's matches and flush, so an interruption loses at most this pair.

@@ -2,25 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
+from pipeline.config import defaults
 from pipeline.images import to_gray
 
 if TYPE_CHECKING:
     import torch
 
-default_conf: dict[str, Any] = {
-    "max_size": 1600,  # longest side the image is downscaled to before detection (None: as is)
-    "max_keypoints": 8000,
-    "root_sift": True,
-    "ratio": 0.85,
-    "mutual": True,
-    "contrast_threshold": 0.02,
-}
+# Options and their defaults: the ``matcher.sift`` section of configs/default.yaml (documented there).
+default_conf: dict[str, Any] = defaults("matcher.sift")
 
 
 @dataclass
@@ -121,11 +118,13 @@ class SiftMatcher:
 #    exact values (the mutual check searches the claimed columns the same way).
 #
 # The candidate sets are provably complete: ``_bf16_error_bounds`` bounds the error of the bf16
-# product before its final rounding (inputs rounded to bf16, float32 accumulation), the final
-# rounding is monotone, and each threshold is lowered by that bound (see ``_candidates``). Exact
-# values are float32 dot products; they can differ from the entries of one big float32 matrix
-# product in the last bits (summation order), which changes a match only if two similarities, or a
-# ratio and its threshold, agree to ~1e-7.
+# product before its final rounding (inputs rounded to bf16, float32 accumulation), that rounding is
+# monotone and to nearest (checked in the tests), and each threshold is lowered by the bound (see
+# ``_candidates``). The exact values come from the same float32 BLAS kernel as one big product
+# (``_exact_dots``): with MKL they equal its entries bit for bit in our runs, so ties, near-ties and
+# confidences come out as in the plain computation (MKL does not promise that without its
+# conditional numerical reproducibility mode; a differing last bit changes a match only where two
+# similarities, or a ratio and its threshold, agree to ~1e-7).
 
 _CHUNK = 128  # columns per chunk of the chunk-max reduction (rows need >= 2 chunks: N1 > _CHUNK)
 _BLOCK_ROWS = 1024  # query rows per bf16 product block (1024 x 8k bf16: 16 MB; few blocks: few thread syncs)
@@ -159,22 +158,32 @@ def match_descriptors_reference(
 
 
 def match_descriptors(
-    d0: np.ndarray, d1: np.ndarray, ratio: float, mutual: bool, small_product: int = _SMALL_PRODUCT
+    d0: np.ndarray,
+    d1: np.ndarray,
+    ratio: float,
+    mutual: bool,
+    small_product: int = _SMALL_PRODUCT,
+    threads: int | None = 1,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Same matches as :func:`match_descriptors_reference`, without the full float32 matrix.
 
     bf16 candidate search, then exact float32 re-scoring (see the comment above ``_CHUNK``).
-    Problems with ``N0 * N1 < small_product`` or N1 <= ``_CHUNK`` take the plain path. Exactly equal
+    Problems with ``N0 * N1 < small_product`` or N1 <= ``_CHUNK`` take the plain path.
+
+    ``threads``: torch threads for the call (restored after; None: as set). The default 1 is
+    deliberate: the search is ~100 short operations, and each multi-threaded one waits for every
+    thread, so as soon as another process wants the cores (2 shared cores here) 2 threads ran 3-10x
+    slower than 1; on idle cores 2 threads gain ~1.5x. Parallelise across pairs instead. Exactly equal
     similarities go to the lowest index, as ``argmax`` does (``topk`` leaves the order of tied
-    nearest neighbours unspecified; a tie is kept only when both distances are 0, i.e. duplicate
-    descriptors). Deterministic.
+    nearest neighbours unspecified; with ``ratio <= 1`` such a tie is kept only when both distances
+    are 0, i.e. duplicate descriptors). Deterministic, and independent of the thread count.
     """
     import torch
 
     n0, n1 = len(d0), len(d1)
     if n0 * n1 < small_product or n1 <= _CHUNK:
         return match_descriptors_reference(d0, d1, ratio, mutual)
-    with torch.inference_mode():
+    with _torch_threads(threads), torch.inference_mode():
         x, y = _normalised(d0), _normalised(d1)
         xb, yb = x.bfloat16(), y.bfloat16()
         signed = bool((x < 0).any() or (y < 0).any())  # (Root)SIFT never is
@@ -193,10 +202,27 @@ def match_descriptors(
             best = torch.full((len(cols),), -torch.inf).scatter_reduce(0, claim, s1, "amax")
             ci, ri = _candidates(yb[cols], _pad_rows(xb, _CHUNK), n0, signed, err_y[cols], thresholds=best)
             cval = _exact_dots(x, y, ri, cols[ci])
-            _, winner, _ = _top_two(ci, ri, cval)  # one run per claimed column (holds its claimants)
+            claimed, winner, _ = _top_two(ci, ri, cval)  # argmax row of each claimed column
+            assert len(claimed) == len(cols)  # every column's run holds at least its claimants
             mutual_ok = ri[winner][claim] == rows
             rows, j1, conf = rows[mutual_ok], j1[mutual_ok], conf[mutual_ok]
         return rows.numpy(), j1.numpy(), conf.numpy().astype(np.float32)
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the block with ``threads`` torch threads (None: unchanged), then restore the setting."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads is None or threads == before:
+        yield
+        return
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _normalised(d: np.ndarray) -> torch.Tensor:
@@ -220,12 +246,11 @@ def _bf16_error_bounds(
     """Per-row bounds (float64) on |float32 value of xb.yb - float32 dot product x.y|.
 
     ``err_x[i]`` holds for the pair (i, j) with any j, ``err_y[j]`` for any i. The bf16 product's
-    entries are these float32 values rounded (monotonically) to bf16. With rounding errors
+    entries are these float32 values rounded to the nearest bf16. With rounding errors
     ``ex = x - xb``, ``ey = y - yb``: |x.y - xb.yb| <= |ex| |y| + |xb| |ey| (Cauchy-Schwarz), and
     float32 accumulation of D terms adds at most gamma_D |xb| |yb| (gamma_D |x| |y| for x.y), with
     the unit roundoff doubled in case of directed rounding, plus D flushed denormals.
     """
-
     import torch
 
     def norms(t: torch.Tensor) -> torch.Tensor:  # float32 (relative error ~1e-6: inside the 1%)
@@ -237,7 +262,8 @@ def _bf16_error_bounds(
     dim = x.shape[1]
     gamma = dim * 2.0**-23 / (1 - dim * 2.0**-23)
 
-    def bound(e_a: torch.Tensor, n_a: torch.Tensor, nb_a: torch.Tensor, e_b, n_b, nb_b) -> torch.Tensor:
+    def bound(*a_then_b: torch.Tensor) -> torch.Tensor:  # per row of a, for any row of b
+        e_a, n_a, nb_a, e_b, n_b, nb_b = a_then_b
         inputs = e_a * n_b.max() + nb_a * e_b.max()
         return (inputs + gamma * (nb_a * nb_b.max() + n_a * n_b.max()) + dim * 2.0**-126) * 1.01 + _SLACK
 
@@ -280,12 +306,15 @@ def _rounding_interval(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _floor_keys(values: torch.Tensor) -> torch.Tensor:
-    """int16 keys of bf16 numbers at most ``values`` (float64): anything that rounds from
-    ``>= values`` has a key ``>=`` these (rounding is monotone)."""
+    """int16 keys of the largest bf16 numbers <= ``values`` (float64).
+
+    Rounding is monotone, so anything that rounds from ``>= values`` has a key ``>=`` these.
+    """
     import torch
 
-    k = _to_keys_(values.bfloat16().view(torch.int16).clone())
-    return (k.int() - 1).clamp_min(_INT16_MIN).to(torch.int16)
+    nearest = values.bfloat16()
+    k = _to_keys_(nearest.view(torch.int16).clone()).int() - (nearest.double() > values).int()
+    return k.clamp_min(_INT16_MIN).to(torch.int16)
 
 
 def _candidates(
@@ -353,12 +382,14 @@ def _exact_dots(x: torch.Tensor, y: torch.Tensor, i: torch.Tensor, j: torch.Tens
 
     Pairs are grouped by blocks of ``_GROUP`` consecutive rows of ``x``; each block meets (up to
     ``_GROUP_COLS`` at a time) the columns its pairs need in one batched float32 matrix product,
-    the same BLAS kernel as the full product. With MKL this reproduces the reference's entries bit
-    for bit (measured; a per-pair dot product, summed in another order, agrees with ~50-70% of
-    them and is otherwise off in the last bits).
+    the same BLAS kernel as the full product. With MKL this reproduced the reference's entries bit
+    for bit in our runs (a per-pair dot product, summed in another order, agrees with only ~20-70%
+    of them and is otherwise off in the last bits).
     """
     import torch
 
+    if len(i) == 0:
+        return torch.zeros(0, dtype=torch.float32)
     n1 = len(y)
     block = torch.div(i, _GROUP, rounding_mode="floor")
     pairs, inverse = torch.unique(block * n1 + j, return_inverse=True)  # sorted by block, column

@@ -18,15 +18,15 @@ channels_last backbone; fp32 outputs equal the raw network's to float rounding).
 from __future__ import annotations
 
 import functools
-import hashlib
 import logging
-from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
+from pipeline.cache import file_sha1
+from pipeline.config import defaults
 from pipeline.images import to_gray
 from pipeline.topicfm.model import TopicFM
 from pipeline.topicfm.model import default_conf as model_default_conf
@@ -64,18 +64,8 @@ def resolve_precision(precision: str, device: torch.device, fp16: bool) -> str:
         return "fp16" if fp16 else "fp32"
     return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
-default_conf: dict[str, Any] = {
-    "weights": None,  # path to topicfm_fast.ckpt / topicfm_plus.ckpt (.ckpt, .pt or .safetensors)
-    "variant": "fast",  # fast | plus; must agree with the checkpoint
-    "max_size": 1472,  # longest side fed to the network (None: image as is, sides % 16 == 0)
-    "match_threshold": 0.25,  # coarse dual-softmax threshold (the authors' test setting)
-    "device": "auto",  # auto | cpu | cuda
-    "fp16": True,  # with precision "auto": fp16 autocast on CUDA (false: fp32 there); ignored on CPU
-    "precision": "auto",  # fp32 | bf16 | auto (see the module docstring); part of the signature
-    "random_init": False,  # allow weights=None: random weights at the published widths (benchmarks)
-    "chunk_size": 1024,  # rows per chunk of the memory-efficient coarse matching (no effect on output)
-    "allow_pickle": False,  # accept checkpoints that pickle Python objects (unpickling runs code: trusted files only)
-}
+# Options and their defaults: the ``matcher.topicfm`` section of configs/default.yaml (documented there).
+default_conf: dict[str, Any] = defaults("matcher.topicfm")
 
 
 def network_size(width: int, height: int, max_size: int | None) -> tuple[int, int]:
@@ -92,15 +82,6 @@ def network_size(width: int, height: int, max_size: int | None) -> tuple[int, in
         max(DIVISOR, round(width * scale / DIVISOR) * DIVISOR),
         max(DIVISOR, round(height * scale / DIVISOR) * DIVISOR),
     )
-
-
-def file_sha1(path: str | Path) -> str:
-    """SHA-1 of a file's bytes (the identity of a checkpoint in cache keys)."""
-    digest = hashlib.sha1()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def to_original(points: torch.Tensor, sx: float, sy: float) -> np.ndarray:

@@ -122,9 +122,11 @@ def query_expansion(descriptors: np.ndarray, n: int) -> np.ndarray:
 
 
 def retrieval_pairs(image_dir: Path, names: list[str], conf: dict) -> list[Pair]:
-    """Pairs by global VLAD similarity (``conf``: ``pairs.retrieval``), connected, every image with partners."""
+    """Pairs by global VLAD similarity (``conf``: ``pairs.retrieval``), every image with partners, connected
+    when ``conf["connect"]``."""
     descriptors = global_descriptors(image_dir, names, conf)
     return pairs_from_similarity(
         names, descriptors @ descriptors.T, top_k=int(conf["top_k"]), min_similarity=float(conf["min_similarity"]),
         max_extra=int(conf["max_extra"]), min_pairs_per_image=int(conf["min_pairs_per_image"]),
+        connect=bool(conf["connect"]),
     )

@@ -1,4 +1,4 @@
-"""Pairs from an image-similarity matrix: top-k per image, thresholds, and a connected pair graph."""
+"""Pairs from an image-similarity matrix: top-k per image, thresholds, and (optionally) a connected pair graph."""
 
 from __future__ import annotations
 
@@ -41,10 +41,11 @@ def connect_components(sim: np.ndarray, edges: set[tuple[int, int]]) -> set[tupl
 
 def pairs_from_similarity(
     names: list[str], sim: np.ndarray, top_k: int, min_similarity: float = -np.inf, max_extra: int = 0,
-    min_pairs_per_image: int = 0,
+    min_pairs_per_image: int = 0, connect: bool = True,
 ) -> list[Pair]:
     """Pairs from an (N, N) image similarity: per image its ``top_k`` most similar partners at or above
-    ``min_similarity``, up to ``max_extra`` more above it, at least ``min_pairs_per_image``; then connected."""
+    ``min_similarity``, up to ``max_extra`` more above it, at least ``min_pairs_per_image``; then, with
+    ``connect``, components joined by their most similar pair (off for folders mixing several scenes)."""
     n = len(names)
     if sim.shape != (n, n):
         raise ValueError(f"similarity matrix has shape {sim.shape}, expected ({n}, {n})")
@@ -58,5 +59,6 @@ def pairs_from_similarity(
         chosen = set(above[:top_k].tolist()) | set(above[top_k : top_k + max_extra].tolist())
         chosen |= set(ranked[:min_pairs_per_image].tolist())
         edges |= {(min(i, j), max(i, j)) for j in chosen}
-    edges |= connect_components(masked, edges)
+    if connect:
+        edges |= connect_components(masked, edges)
     return normalise_pairs([(names[i], names[j]) for i, j in edges])

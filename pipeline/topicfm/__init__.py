@@ -5,7 +5,9 @@ Parts: ``backbone`` (FPN, 1/8 and 1/2 maps), ``topic_transformer`` (context pool
 context merging), ``coarse_matching`` (dual-softmax, threshold, border, mutual NN; chunked),
 ``fine_matching`` (MLP-Mixer refinement with the self-detector), ``model`` (the network),
 ``weights`` (strict checkpoint loading), ``topic_picture`` (covisible-topic visualisation). The
-matcher wrapper is ``pipeline.matchers.topicfm.TopicFMMatcher``.
+matcher wrapper is ``pipeline.matchers.topicfm.TopicFMMatcher``; it calls
+``TopicFM.prepare_for_inference()`` (BatchNorm folded, channels_last) after loading, and picks the
+precision (``precision``: fp32 | bf16 | auto). The raw network stays bit-exact with the authors'.
 """
 
 from pipeline.topicfm.model import TopicFM, default_conf

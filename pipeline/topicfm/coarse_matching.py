@@ -25,6 +25,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+# Column sums of a chunk below this are recomputed with their own shift (see _chunk_logsumexp_one_exp).
+SAFE_COLUMN_SUM = 1e-30
+
 
 def similarity(feat0: torch.Tensor, feat1: torch.Tensor) -> torch.Tensor:
     """Scaled similarity s = f0 f1^T / sqrt(C) for (L, C) and (S, C) features; (L, S)."""
@@ -90,19 +93,24 @@ def _chunk_logsumexp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch.Tensor,
 
 
 def _chunk_logsumexp_one_exp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`_chunk_logsumexp` with one exponential pass instead of two.
+    """:func:`_chunk_logsumexp` with one exponential pass instead of two (same values to rounding).
 
     E = exp(s - m_row) gives the row sums; the column sums are w^T E with w_i = exp(m_i - M),
-    M the chunk maximum (a vector-matrix product instead of a column max and a second exp pass).
-    Exact up to float rounding as long as no value in the chunk lies more than ~87 below M
-    (float32 exp underflow): the caller guarantees |s| < 40 from the feature norms.
+    M the chunk maximum: a vector-matrix product instead of a column max and a second exp pass.
+    Terms that underflow in float32 are each below 1.2e-38, so a column sum of at least
+    SAFE_COLUMN_SUM has lost less than 1e-5 of itself (1024 rows); when any column sum is smaller
+    (features with a very wide similarity range) the chunk's columns are redone exactly.
     """
     row_max = s.amax(dim=1)
     torch.sub(s, row_max[:, None], out=work).exp_()
     row_lse = work.sum(dim=1).log_().add_(row_max)
     top = row_max.max()
-    col_lse = torch.mv(work.transpose(0, 1), (row_max - top).exp_()).log_().add_(top)
-    return row_max, row_lse, col_lse
+    col_sum = torch.mv(work.transpose(0, 1), (row_max - top).exp_())
+    if bool(col_sum.min() < SAFE_COLUMN_SUM):
+        col_max = s.amax(dim=0)
+        torch.sub(s, col_max[None, :], out=work).exp_()
+        return row_max, row_lse, work.sum(dim=0).log_().add_(col_max)
+    return row_max, row_lse, col_sum.log_().add_(top)
 
 
 def chunked_mutual_matches(
@@ -124,7 +132,7 @@ def chunked_mutual_matches(
       bound, so such a row holds no match, and since any accepted match has P_c > thr, a skipped
       row can never be the column maximum that would have vetoed it.
     * Pass 1 takes one exp pass per chunk (column sums as a vector-matrix product, see
-      :func:`_chunk_logsumexp_one_exp`) when the feature norms bound |s| below 40, else two.
+      :func:`_chunk_logsumexp_one_exp`).
     * Pass 2, on the remaining rows: log P_c = 2 s_ij - lse_row_i - lse_col_j as one addmm (the
       row term folded in as an extra feature column; 2 / sqrt(C) is a power of two for the
       published widths, so the scaling is exact); its row argmax and column maxima (the mutual
@@ -155,14 +163,11 @@ def _chunked_mutual_matches(
     lse_row = torch.empty(n0, device=device)
     row_max = torch.empty(n0, device=device)
     lse_col = torch.full((n1,), -float("inf"), device=device)
-    # |s_ij| <= |f_i| |f_j| / sqrt(C): below 40 no exp in a chunk can underflow with one shared shift.
-    bound = float(feat0.norm(dim=1).max() * feat1.norm(dim=1).max()) / feat0.shape[-1] ** 0.5 if n0 and n1 else 0.0
-    chunk_lse = _chunk_logsumexp_one_exp if bound < 40 else _chunk_logsumexp
     for start in range(0, n0, chunk):  # pass 1: row and column log-sum-exp, row maxima
         rows = slice(start, start + chunk)
         r = scaled0[rows].shape[0]
         s = torch.mm(scaled0[rows], right, out=sim_buf[:r])
-        row_max[rows], lse_row[rows], chunk_col = chunk_lse(s, work_buf[:r])
+        row_max[rows], lse_row[rows], chunk_col = _chunk_logsumexp_one_exp(s, work_buf[:r])
         lse_col = torch.logaddexp(lse_col, chunk_col)
     live = (torch.exp(row_max - lse_row) > thr).nonzero(as_tuple=True)[0]
     # log P_c = 2 s_ij - lse_row_i - lse_col_j in one product: [2 f_i / sqrt(C), -lse_row_i] . [f_j, 1].

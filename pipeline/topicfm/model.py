@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import Any
 
@@ -117,7 +118,9 @@ class TopicFM(nn.Module):
         feat0 = coarse0.flatten(2).transpose(1, 2).float()
         feat1 = coarse1.flatten(2).transpose(1, 2).float()
         del coarse0, coarse1
-        feat0, feat1, prob0, prob1 = self.coarse_net(feat0, feat1, with_topics=with_topics)
+        fp32_only = contextlib.nullcontext() if self._coarse_net_follows_autocast() else torch.autocast(image0.device.type, enabled=False)
+        with fp32_only:
+            feat0, feat1, prob0, prob1 = self.coarse_net(feat0, feat1, with_topics=with_topics)
 
         thr, border = self.conf["match"]["thr"], self.conf["match"]["border_rm"]
         out: dict[str, torch.Tensor] = {}
@@ -164,6 +167,17 @@ class TopicFM(nn.Module):
         if with_topics:
             out["topic_probs0"], out["topic_probs1"] = prob0, prob1
         return out
+
+    def _coarse_net_follows_autocast(self) -> bool:
+        """Whether the coarse transformer may run under the caller's autocast (bf16 / fp16).
+
+        TopicFM+ routes every cell by its argmax topic (covisible-topic selection, in-topic
+        attention), and reduced precision flips those discrete choices: on the fixture pair fp16
+        kept 33% and bf16 75% of the fp32 coarse matches, bf16 with this stage in fp32 95%. So
+        TopicFM+'s coarse transformer always runs in fp32; TopicFM-fast's (no routing) follows
+        the autocast.
+        """
+        return self.conf["coarse"]["n_samples"] == 0
 
     def _fine_windows(self, pyramid: tuple, ids: torch.Tensor, hw_c: tuple[int, int], window: int) -> torch.Tensor:
         """(M, W*W, C) fine windows of cells ``ids``, from the needed tiles or the whole fine map."""

@@ -1,0 +1,103 @@
+"""Accuracy parts of mapping, each shown to have its effect on a synthetic scene: camera grouping and
+its per-image fallback, several mapping attempts, the relaxed pass that registers leftover images."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pipeline import database, mapping
+from pipeline.cache import done_info
+from pipeline.cameras import camera_groups, camera_priors
+from pipeline.config import load_config
+from pipeline.evaluate import evaluate
+from pipeline.images import ImageInfo, read_survey
+from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
+from pipeline.io.pairs_file import read_pairs
+from pipeline.io.verified_h5 import read_verified
+from pipeline.reconstruct import run
+from pipeline.synth import make_scene
+
+FAST = ["matcher.name=sift", "matcher.sift.max_size=640", "matcher.sift.max_keypoints=2000"]
+
+
+def info(w: int, h: int, focal: float | None = None, make: str = "", model: str = "") -> ImageInfo:
+    return ImageInfo("sha", w, h, focal, make, model)
+
+
+def test_camera_groups_follow_exif_then_size_then_images() -> None:
+    one_capture = {"a": info(640, 480), "b": info(640, 480), "c": info(480, 640)}
+    groups, reason = camera_groups(one_capture, "auto")
+    assert groups == {"a": 0, "b": 0, "c": 1} and "by image size" in reason
+    mixed = {**one_capture, "d": info(100, 80)}  # three sizes without EXIF: a collection, not one capture
+    assert len(set(camera_groups(mixed, "auto")[0].values())) == 4
+    exif = {"x": info(640, 480, 500.0, "Canon", "R5"), "y": info(640, 480, 500.0, "Canon", "R5"),
+            "z": info(640, 480, 700.0, "Canon", "R5"), "w": info(640, 480)}
+    groups, reason = camera_groups(exif, "auto")
+    assert groups["x"] == groups["y"] != groups["z"] and groups["w"] not in (groups["x"], groups["z"])
+    assert "EXIF" in reason
+    assert len(set(camera_groups(exif, "per_image")[0].values())) == 4
+    assert set(camera_groups(exif, "per_size")[0].values()) == {0}
+
+
+@pytest.mark.slow
+def test_wrongly_shared_cameras_fall_back_to_per_image(tmp_path: Path) -> None:
+    # Two lenses (focal 1x and 0.7x) of one image size and no EXIF: "auto" shares one camera by size.
+    make_scene(tmp_path / "data", n_images=12, seed=0, size=(320, 240), cameras=2)
+    labels, thresholds = tmp_path / "data/train/train_labels.csv", tmp_path / "data/train/train_thresholds.csv"
+    scores = {}
+    for fallback in ("false", "true"):
+        out = tmp_path / f"{fallback}.csv"
+        run(tmp_path / "data", out, load_config(None, [*FAST, "cameras.mode=auto", f"cameras.fallback_per_image={fallback}"]),
+            tmp_path / "work")
+        scores[fallback] = evaluate(labels, thresholds, out, metric="imc2023")["mean"]
+    decided = done_info(tmp_path / "work/synthetic/box-scene/sparse")["fallback"]
+    assert decided["kept"] == "per_image" and decided["grouped"][1] > 1.5 * decided["per_image"][1]
+    assert scores["true"] >= 0.9 > 0.5 > scores["false"], scores
+
+
+@pytest.fixture(scope="module")
+def verified_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 10-image synthetic scene run up to verification (its work folder)."""
+    root = tmp_path_factory.mktemp("robust")
+    make_scene(root / "data", n_images=10, seed=0, size=(320, 240))
+    run(root / "data", root / "s.csv", load_config(None, [*FAST, "cameras.mode=per_size"]), root / "w",
+        stop_after="verification")
+    return root
+
+
+def _database(root: Path, weaken: str | None, inliers: int, out: Path) -> Path:
+    """``database.db`` of the scene with the verified pairs of image ``weaken`` cut to ``inliers`` inliers."""
+    w = root / "w/synthetic/box-scene"
+    infos = read_survey(w / "images.json")
+    verified = {p: ((F, inl[:inliers]) if weaken in p else (F, inl)) for p, (F, inl) in read_verified(w / "verified.h5").items()}
+    pairs = read_pairs(w / "pairs.txt")
+    database.write_database(out, camera_priors(infos, 1.2), read_keypoints(w / "keypoints.h5"),
+                            read_merged_matches(w / "keypoints.h5", pairs), verified, camera_groups(infos, "per_size")[0])
+    return out
+
+
+@pytest.mark.slow
+def test_relaxed_pass_registers_an_image_the_strict_pass_rejects(verified_scene: Path, tmp_path: Path) -> None:
+    names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
+    weak = names[5]
+    db = _database(verified_scene, weak, 12, tmp_path / "weak.db")  # 12 < min_num_matches (15): pairs unused
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+    conf = load_config(None, FAST)["mapping"]
+    strict = mapping.run({**conf, "relaxed_pass": False}, db, images, tmp_path / "strict")
+    relaxed = mapping.run({**conf, "relaxed_pass": True}, db, images, tmp_path / "relaxed")
+    assert strict[0].num_reg_images() == 9 and weak not in {im.name for im in strict[0].images.values()}
+    assert relaxed[0].num_reg_images() == 10 and weak in {im.name for im in relaxed[0].images.values() if im.has_pose}
+
+
+@pytest.mark.slow
+def test_several_attempts_keep_the_best_seed(verified_scene: Path, tmp_path: Path) -> None:
+    db = _database(verified_scene, None, 0, tmp_path / "db.db")
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+    conf = load_config(None, FAST)["mapping"]
+    single = [mapping.model_score(mapping.run({**conf, "seed": k}, db, images, tmp_path / f"seed{k}")) for k in range(3)]
+    best = mapping.model_score(mapping.run({**conf, "attempts": 3}, db, images, tmp_path / "three"))
+    assert best == max(single)
+    shutil.rmtree(tmp_path / "three")
