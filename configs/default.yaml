@@ -81,9 +81,9 @@ cameras:
   # auto: images with the same EXIF make/model/focal and size share one; images without EXIF share by
   # size when they come in at most 2 sizes (one capture), else every image has its own (a mixed folder).
   mode: auto
-  # When cameras are shared, also map with per-image cameras and keep that model when the grouped one
-  # registers fewer images or its mean reprojection error is above fallback_error_ratio x the per-image
-  # one (cameras wrongly shared, e.g. two lenses of one image size without EXIF). Costs one more mapping.
+  # When cameras are shared, also map with per-image cameras and keep that model when it registers more
+  # images, or as many while the grouped mean reprojection error is above fallback_error_ratio x its own
+  # (cameras wrongly shared, e.g. two lenses of one image size without EXIF). Costs one more mapping.
   fallback_per_image: true
   fallback_error_ratio: 1.5
   focal_prior: 1.2          # without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
@@ -101,7 +101,7 @@ mapping:
   attempts: 1               # incremental mappings with seeds seed, seed+1, ...: the best (most registered) is kept
   relaxed_pass: false       # register leftover images into the best model with the relaxed thresholds below
   relaxed:                  # (this also merges models that connect to the best one)
-    min_num_matches: 8
+    min_num_matches: 8      # only matters below verification.min_inliers (weaker pairs are not in the database)
     abs_pose_min_num_inliers: 10
     abs_pose_min_inlier_ratio: 0.1
     abs_pose_max_error: 16.0
@@ -117,7 +117,8 @@ imc2025:
   min_cluster_size: 3       # clusters with fewer images are written as outliers
   split_components: true    # map each connected component of the verified pair graph (pairs with at least
                             # mapping.min_num_matches inliers) on its own, so no weak link joins two places, with
-                            # camera grouping and exhaustive pairs per component (dev mix: 100 vs 93.3, 4-11% more time)
+                            # camera grouping and the normal pair selection per component (exhaustive below
+                            # pairs.exhaustive_below; dev mix: 100 vs 93.3, 4-11% more time)
 
 run:
   seed: 0
@@ -128,6 +129,7 @@ run:
     num_workers: 2        # matcher actors, each holding its own loaded matcher (one per GPU for TopicFM)
     gpus_per_worker: 0.0  # GPUs reserved per actor (1.0: one GPU each; 0: CPU matching)
     cpus_per_worker: 1.0  # CPUs reserved per actor; also its torch/OpenCV thread count (at least 1)
+    parallel_scenes: false  # with several scenes: the stages after matching run as Ray tasks, one scene each
 
 fmatrix:
   # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.

@@ -84,11 +84,15 @@ def run_stage(output: str | Path, key: str, compute: Callable[[], dict | None], 
 
     ``compute`` writes ``output`` (atomically) and returns info recorded in the sidecar. The sidecar
     is removed first, so a crash mid-stage never leaves an output paired with a key; the output is
-    removed too unless the stage is ``resumable`` (it then reuses its own partial work).
+    removed too unless the stage is ``resumable`` (it then reuses its own partial work). An info with
+    ``"complete": False`` (a resumable stage that could not do everything) is not marked done, so the
+    next run tries again ("incomplete").
     """
     if is_done(output, key):
         return "cached"
     invalidate(output, remove_output=not resumable)
-    info = compute()
-    mark_done(output, key, **(info or {}))
+    info = compute() or {}
+    if info.get("complete") is False:
+        return "incomplete"
+    mark_done(output, key, **info)
     return "computed"

@@ -25,6 +25,7 @@ _CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 CONFIG_DIR = _CHECKOUT_CONFIGS if _CHECKOUT_CONFIGS.is_dir() else Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
 
+MAX_SEED = 2**31 - 1 - 20  # OpenCV and pycolmap take 32-bit seeds; mapping attempts add up to 19
 MATCHERS = ("topicfm", "sift")
 CAMERA_MODES = ("auto", "per_size", "per_image")
 PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
@@ -105,7 +106,7 @@ SCHEMA: dict[str, Spec] = {
     "mapping.method": Spec(str, choices=("incremental", "global")),
     "mapping.min_model_size": _int(2),
     "mapping.multiple_models": BOOL,
-    "mapping.seed": _int(0),
+    "mapping.seed": _int(0, MAX_SEED),
     "mapping.num_threads": _int(-1),
     "mapping.min_num_matches": _int(1),
     "mapping.init_min_num_inliers": _int(1),
@@ -122,12 +123,13 @@ SCHEMA: dict[str, Spec] = {
     "imc2025.min_model_size": _int(2),
     "imc2025.min_cluster_size": _int(1),
     "imc2025.split_components": BOOL,
-    "run.seed": _int(0),
+    "run.seed": _int(0, MAX_SEED),
     "run.colmap_log_level": _int(0, 3),
     "run.executor": Spec(str, choices=("local", "ray")),
     "run.ray.address": PATH,
     "run.ray.num_workers": _int(1),
     "run.ray.gpus_per_worker": _num(0.0),
+    "run.ray.parallel_scenes": BOOL,
     "run.ray.cpus_per_worker": _num(0.0),
     "fmatrix.threshold_px": _num(1e-6),
     "fmatrix.confidence": _num(0.0, 1.0),
@@ -267,7 +269,15 @@ def check_value(key: str, value: Any, spec: Spec) -> Any:
     elif spec.kind is int:
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif spec.kind is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        try:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        except OverflowError:  # an integer too large for a float
+            ok = False
         value = float(value) if ok else value
     elif spec.kind is str:
         ok = isinstance(value, str) and (spec.choices is None or value in spec.choices)

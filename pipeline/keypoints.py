@@ -54,7 +54,8 @@ def one_to_one(i0: np.ndarray, i1: np.ndarray, score: np.ndarray) -> np.ndarray:
     return np.sort(cand[np.sort(u1)])
 
 
-def run(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path) -> dict[str, int]:
+def run(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path,
+        identities: dict[str, str] | None = None) -> dict[str, int]:
     """Build ``keypoints.h5`` at ``out`` from ``matches.h5``; return the number of keypoints and kept matches.
 
     ``cell_px=None`` merges only identical positions (for detector-based matchers such as SIFT,
@@ -62,7 +63,7 @@ def run(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path)
     """
     per_image_xy: dict[str, list[np.ndarray]] = defaultdict(list)
     per_image_score: dict[str, list[np.ndarray]] = defaultdict(list)
-    raw = read_matches(matches_path, pairs)
+    raw = read_matches(matches_path, pairs, identities)  # a pair matched from other image contents counts as absent
     for a, b in pairs:
         m = raw[(a, b)]
         per_image_xy[a].append(m["keypoints0"])

@@ -59,6 +59,7 @@ from ray.exceptions import GetTimeoutError, RayActorError
 from tqdm import tqdm
 
 from pipeline.cache import stage_key
+from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity
 from pipeline.io.pairs_file import Pair
@@ -69,7 +70,7 @@ logger = logging.getLogger(__name__)
 
 TEST_EXIT_ENV = "PIPELINE_RAY_TEST_EXIT_AT"
 DEFAULT_OPTIONS: dict[str, Any] = {
-    "address": None, "num_workers": 2, "gpus_per_worker": 0.0, "cpus_per_worker": 1.0,  # the run.ray keys
+    **defaults("run.ray"),  # the run.ray keys, from configs/default.yaml; below, Python-only options
     "ship_images": False, "chunk_pairs": 16, "inflight_per_worker": 4, "max_restarts": 3,
     "start_timeout_s": 600.0, "stall_timeout_s": 3600.0,
 }
@@ -201,7 +202,7 @@ def _options(ray_conf: dict | None) -> dict:
     return conf
 
 
-def _connect(conf: dict) -> None:
+def connect(conf: dict) -> None:
     """Join the cluster at ``address``, or start a local instance sized to this machine."""
     if ray.is_initialized():
         return
@@ -254,7 +255,7 @@ def _pool(matcher_config: dict, conf: dict, expected: str | None) -> _Pool:
     pool = _SESSION.pool
     if pool is not None and pool.key == key and (expected is None or pool.signature == expected):
         return pool
-    _kill_pool()
+    stop_actors()
     actors = [_new_actor(conf, matcher_config, int(exit_at) if exit_at and i == 0 else None)
               for i in range(int(conf["num_workers"]))]
     t0 = time.perf_counter()
@@ -270,7 +271,8 @@ def _pool(matcher_config: dict, conf: dict, expected: str | None) -> _Pool:
     return _SESSION.pool
 
 
-def _kill_pool() -> None:
+def stop_actors() -> None:
+    """Kill the matching actors (their CPUs and GPUs go back to Ray); the next matching starts new ones."""
     pool, _SESSION.pool = _SESSION.pool, None
     if pool is not None and ray.is_initialized():
         for slot in pool.slots:
@@ -279,7 +281,7 @@ def _kill_pool() -> None:
 
 def shutdown() -> None:
     """End the actors, and the Ray instance if this module started it (a joined cluster keeps running)."""
-    _kill_pool()
+    stop_actors()
     if ray.is_initialized() and _SESSION.started:
         ray.shutdown()
     _SESSION.started = False
@@ -344,7 +346,7 @@ def run(
     """
     conf, matcher_config = _options(_plain(ray_conf or {})), _plain(matcher_config)
     image_dir, out = Path(image_dir), Path(out)
-    _connect(conf)
+    connect(conf)
     pool = _pool(matcher_config, conf, signature_text(signature) if signature is not None else None)
     writer = MatchesWriter(out, pool.signature)
     counts = {"matched": 0, "failed": 0, "resumed": 0}

@@ -59,6 +59,7 @@ class SceneRun:
     groups: dict[str, int] = field(default_factory=dict)  # camera index of each image
     pairs: list[Pair] = field(default_factory=list)
     keys: dict[str, str] = field(default_factory=dict)
+    match_counts: dict[str, int] = field(default_factory=dict)  # this run's matching (also when not marked done)
     paths: dict[str, Path] = field(default_factory=dict)
 
     @property
@@ -105,12 +106,13 @@ def _compute_matches(s: SceneRun, out: Path) -> dict:
                                   signature=s.matcher.signature())
     else:
         counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.identities)
-    return {"counts": counts}
+    s.match_counts = counts
+    return {"counts": counts, "complete": counts["failed"] == 0}  # failed pairs: retried by the next run
 
 
 def _collect_matches(s: SceneRun, out: Path, result: SceneResult) -> None:
-    info = done_info(out)
-    result.pairs_matched = len(s.pairs) - int(info.get("counts", {}).get("failed", 0))
+    counts = done_info(out).get("counts") or s.match_counts
+    result.pairs_matched = len(s.pairs) - int(counts.get("failed", 0))
 
 
 def _cell_px(s: SceneRun) -> float | None:
@@ -189,7 +191,7 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("matches", lambda s: s.work / match_pairs.output_name(s.matcher),
           lambda s: s.matcher.signature(), _compute_matches, _collect_matches, resumable=True),
     Stage("keypoints", lambda s: s.work / "keypoints.h5", _cell_px,
-          lambda s, out: keypoints.run(_cell_px(s), s.paths["matches"], s.pairs, out), _nothing),
+          lambda s, out: keypoints.run(_cell_px(s), s.paths["matches"], s.pairs, out, s.identities), _nothing),
     Stage("verification", lambda s: s.work / "verified.h5",
           lambda s: [s.config["verification"], s.config["run"]["seed"], _working_scales(s)],
           lambda s, out: verification.run(s.config["verification"], s.paths["keypoints"], s.pairs, out,
@@ -261,7 +263,10 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
                 key = stage_key(previous, stage.depends(s))
                 result.status[stage.name] = run_stage(out, key, functools.partial(stage.compute, s, out),
                                                       resumable=stage.resumable)
-                s.keys[stage.name], s.paths[stage.name], previous = key, out, key
+                # An incomplete output (pairs that failed to match) gives later stages another key, so the
+                # complete rerun does not reuse what was built on it.
+                previous = key if result.status[stage.name] != "incomplete" else stage_key(key, "incomplete")
+                s.keys[stage.name], s.paths[stage.name] = key, out
                 result.files[stage.name] = out.name
                 _write_manifest(s, result)
                 stage.collect(s, out, result)
@@ -314,13 +319,29 @@ def run(
     work, out = Path(work), Path(out)
     layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
     logger.info("found %s", layout.describe())
+    if scenes and out.is_file() and layout.sample_submission is None:
+        layout.rows = detect_layout(data, split=split).rows  # the other scenes' rows of --out stay as they are
     matchers = start_run(config, work)
     poses: dict[tuple[str, str, str], Pose] = {} if fresh else read_previous_submission(out, layout.rows)
     if poses:
         logger.info("%s: keeping its %d registered row(s) until their scenes are redone (--fresh to start over)",
                     out, len(poses))
-    results = []
     write_submission(out, layout.rows, poses)
+    if _parallel_scenes(config, layout, plan, stop_after):
+        results = _run_scenes_on_ray(layout, work, config, matchers, poses, out, fresh)
+    else:
+        results = _run_scenes_in_order(layout, work, config, matchers, poses, out, fresh, stop_after, plan, t0)
+    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
+                         time.perf_counter() - t0, layout.split)
+    write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
+    return summary
+
+
+def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
+                         poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool, stop_after: str | None,
+                         plan: Callable[[SceneInput, dict, float], dict] | None, t0: float) -> list[SceneResult]:
+    """Every scene, one after another; the submission is rewritten after each scene."""
+    results = []
     for scene in layout.scenes:
         logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
         scene_work = work / scene.dataset / scene.scene
@@ -341,10 +362,45 @@ def run(
         logger.info("scene %s: %d/%d registered (%s)%s", scene.key, res.registered, res.images,
                     ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()),
                     f"; model {res.model_dir}" if res.model_dir else "")
-    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
-                         time.perf_counter() - t0, layout.split)
-    write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
-    return summary
+    return results
+
+
+def _parallel_scenes(config: dict, layout: DataLayout, plan: Callable | None, stop_after: str | None) -> bool:
+    """Whether the stages after matching run as Ray tasks, one scene per task (``run.ray.parallel_scenes``)."""
+    return (config["run"]["executor"] == "ray" and bool(config["run"]["ray"]["parallel_scenes"]) and plan is None
+            and stop_after is None and len(layout.scenes) > 1)
+
+
+def _run_scenes_on_ray(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
+                       poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool) -> list[SceneResult]:
+    """Every scene's matching on the driver (through the matching actors), then the later stages as Ray
+    tasks; the submission is rewritten after each task. Results in layout order."""
+    from pipeline import ray_scenes  # imports ray: only when asked for
+
+    jobs = []
+    for scene in layout.scenes:
+        scene_work = work / scene.dataset / scene.scene
+        if fresh and scene_work.is_dir():
+            shutil.rmtree(scene_work)
+        logger.info("scene %s: %d image(s), matching", scene.key, len(scene.names))
+        try:
+            reconstruct_scene(scene, scene_work, config, matchers, stop_after="matches")
+        except Exception as exc:  # the task reports the scene's failure (its stages find the same problem)
+            if fatal_io_error(exc):
+                raise
+            logger.error("scene %s: matching failed: %s", scene.key, exc)
+        jobs.append((scene, scene_work))
+    done: dict[str, SceneResult] = {}
+
+    def finished(scene: SceneInput, res: SceneResult) -> None:
+        _merge_poses(poses, scene, res)
+        done[scene.key] = res
+        write_submission(out, layout.rows, poses)
+        logger.info("scene %s: %d/%d registered (task %s)", scene.key, res.registered, res.images,
+                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
+
+    ray_scenes.run_scenes(reconstruct_scene, jobs, config, matchers.get(config), finished)
+    return [done[s.key] for s in layout.scenes]
 
 
 def _merge_poses(poses: dict[tuple[str, str, str], Pose], scene: SceneInput, res: SceneResult) -> None:

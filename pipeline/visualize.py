@@ -32,7 +32,7 @@ ImageLike = np.ndarray | str | Path
 PoseMap = Mapping[str, tuple[np.ndarray, np.ndarray]]
 
 
-def _pyplot() -> ModuleType:
+def pyplot() -> ModuleType:
     """matplotlib.pyplot on the Agg backend unless a backend (e.g. a notebook's inline one) is already active."""
     import matplotlib
 
@@ -47,7 +47,7 @@ def _as_image(image: ImageLike) -> np.ndarray:
     return image if isinstance(image, np.ndarray) else read_image(image)
 
 
-def _finish(fig, path_or_ax: str | Path | Axes, plt: ModuleType) -> Path | None:
+def finish_figure(fig: object, path_or_ax: str | Path | Axes, plt: ModuleType) -> Path | None:
     """Save and close a figure this module created; nothing to do when drawing into the caller's Axes."""
     if fig is None:
         return None
@@ -75,7 +75,7 @@ def draw_matches(
     images; lines are coloured by ``confidence`` when given. Saves a PNG and returns its path when
     ``path_or_ax`` is a path, else draws into that Axes and returns None.
     """
-    plt = _pyplot()
+    plt = pyplot()
     im0, im1 = _as_image(image0), _as_image(image1)
     kpts0, kpts1 = np.asarray(kpts0, dtype=np.float64).reshape(-1, 2), np.asarray(kpts1, dtype=np.float64).reshape(-1, 2)
     if len(kpts0) != len(kpts1):
@@ -106,7 +106,7 @@ def draw_matches(
     ax.scatter(x1, kpts1[keep, 1], s=3, c=colours)
     ax.set_title(title or f"{len(kpts0)} matches" + (f" ({len(keep)} drawn)" if len(keep) < len(kpts0) else ""))
     ax.set_axis_off()
-    return _finish(fig, path_or_ax, plt)
+    return finish_figure(fig, path_or_ax, plt)
 
 
 def matches_file(scene_work: str | Path) -> Path:
@@ -172,7 +172,7 @@ def plot_cameras(cameras: pycolmap.Reconstruction | PoseMap, path_or_ax: str | P
     of world-to-camera poses (e.g. ``SceneResult.poses``). Saves a PNG and returns its path when
     ``path_or_ax`` is a path, else draws into that Axes and returns None.
     """
-    plt = _pyplot()
+    plt = pyplot()
     if not isinstance(cameras, Mapping):
         cameras = poses_by_name(cameras)
     names, centres, views, ups = camera_centres(cameras)
@@ -203,4 +203,4 @@ def plot_cameras(cameras: pycolmap.Reconstruction | PoseMap, path_or_ax: str | P
     else:
         ax.text(0.5, 0.5, "no registered cameras", ha="center", va="center", transform=ax.transAxes)
     ax.grid(True, alpha=0.3)
-    return _finish(fig, path_or_ax, plt)
+    return finish_figure(fig, path_or_ax, plt)

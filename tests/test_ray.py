@@ -180,3 +180,16 @@ def test_executor_keys_are_validated() -> None:
     assert config()["run"]["executor"] == "local" and config()["run"]["ray"]["address"] is None
     with pytest.raises(ValueError, match="run.executor='spark'"):
         load_config(None, ["run.executor=spark"])
+
+
+@pytest.mark.slow
+def test_scenes_in_parallel_give_the_local_submission_byte_for_byte(tmp_path: Path) -> None:
+    root = tmp_path / "data"
+    for k, name in enumerate(("first", "second", "third")):
+        make_scene(root, n_images=6, seed=k, size=(320, 240), dataset="synthetic", scene=name)
+    local = run(root, tmp_path / "local.csv", config(), tmp_path / "local-work")
+    parallel = run(root, tmp_path / "ray.csv", config("run.executor=ray", "run.ray.parallel_scenes=true"), tmp_path / "ray-work")
+    assert [s.key for s in parallel.scenes] == [s.key for s in local.scenes]
+    assert [s.registered for s in parallel.scenes] == [s.registered for s in local.scenes] and local.scenes[0].registered >= 5
+    assert all(s.status["mapping"] == "computed" and s.status["matches"] == "cached" for s in parallel.scenes)  # in tasks
+    assert (tmp_path / "ray.csv").read_bytes() == (tmp_path / "local.csv").read_bytes()

@@ -309,3 +309,40 @@ def test_two_runs_of_the_readme_main_command_are_byte_identical(tmp_path: Path) 
 
 def test_main_exit_code_for_an_unknown_command() -> None:
     assert main(["nope"]) == 2
+
+
+@pytest.mark.slow
+def test_a_rerun_of_some_scenes_keeps_the_other_scenes_rows(tmp_path: Path) -> None:
+    root = tmp_path / "data"
+    for k, name in enumerate(("first", "second")):
+        make_scene(root, n_images=6, seed=k, size=(320, 240), scene=name)
+    out = tmp_path / "sub.csv"
+    run(root, out, fast_config(), tmp_path / "work")
+    before = registered_rows(out)
+    assert len(before) == 12
+    run(root, out, fast_config("verification.threshold_px=1.5"), tmp_path / "work", scenes=["synthetic/first"])
+    after = registered_rows(out)
+    second = {k: v for k, v in before.items() if "/second/" in k}
+    assert {k: v for k, v in after.items() if "/second/" in k} == second and len(after) == 12
+
+
+@pytest.mark.slow
+def test_pairs_that_failed_to_match_are_retried_by_the_next_run(scene8: Path, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    from pipeline import match_pairs
+    from pipeline.images import ImageError, read_image
+
+    root = copy_data(scene8, tmp_path)
+    broken = sorted(image_dir(root).glob("*.png"))[3].name
+
+    def flaky(path, grayscale=False):
+        if Path(path).name == broken:
+            raise ImageError(f"{path}: cannot decode image (simulated)")
+        return read_image(path, grayscale)
+
+    monkeypatch.setattr(match_pairs, "read_image", flaky)
+    first = run(root, tmp_path / "s.csv", fast_config(), tmp_path / "work").scenes[0]
+    assert first.status["matches"] == "incomplete" and first.pairs_matched == 28 - 7
+    monkeypatch.undo()
+    second = run(root, tmp_path / "s.csv", fast_config(), tmp_path / "work").scenes[0]
+    assert second.status["matches"] == "computed" and second.pairs_matched == 28 and second.registered == 8

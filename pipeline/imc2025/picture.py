@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.imc2025.cluster import OUTLIERS
 from pipeline.io.pairs_file import Pair
 from pipeline.io.verified_h5 import read_verified
-from pipeline.visualize import _finish, _pyplot
+from pipeline.visualize import finish_figure, pyplot
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -49,7 +49,7 @@ def draw_cluster_graph(edges: Mapping[Pair, int], labels: Mapping[str, str], pat
                        title: str | None = None) -> Path | None:
     """Draw the match graph (``edges``: pair -> inliers) of the images of ``labels`` (name -> cluster or
     ``outliers``). Saves a PNG and returns its path when ``path_or_ax`` is a path, else draws into that Axes."""
-    plt = _pyplot()
+    plt = pyplot()
     pos = _positions(labels)
     clusters = sorted({c for c in labels.values() if c != OUTLIERS}, key=lambda c: (len(c), c))
     cmap = plt.get_cmap("tab10" if len(clusters) <= 10 else "tab20")
@@ -79,7 +79,7 @@ def draw_cluster_graph(edges: Mapping[Pair, int], labels: Mapping[str, str], pat
     ax.set_axis_off()
     if labels:
         ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
-    return _finish(fig, path_or_ax, plt)
+    return finish_figure(fig, path_or_ax, plt)
 
 
 def draw_dataset_graph(dataset_work: str | Path, labels: Mapping[str, str], path: str | Path) -> Path:

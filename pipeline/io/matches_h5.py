@@ -128,12 +128,13 @@ def _signature_of(path: Path) -> str | None:
         return None
 
 
-def read_matches(path: Path, pairs: list[Pair]) -> dict[Pair, dict[str, np.ndarray]]:
-    """Read the matches of ``pairs`` (empty arrays for a pair that is absent), opening the file once."""
+def read_matches(path: Path, pairs: list[Pair], identities: dict[str, str] | None = None) -> dict[Pair, dict[str, np.ndarray]]:
+    """Read the matches of ``pairs`` (empty arrays for a pair that is absent, or that was matched from
+    other image contents when ``identities`` are given), opening the file once."""
     out = {}
     with h5py.File(path, "r") as fh:
         for a, b in pairs:
-            if pair_done(fh, a, b):
+            if pair_done(fh, a, b, pair_identity(identities, a, b)):
                 g = fh[a][b]
                 out[(a, b)] = {k: g[k][()] for k in MATCH_KEYS}
             else:
