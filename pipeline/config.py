@@ -290,56 +290,51 @@ def check_value(key: str, value: Any, spec: Spec) -> Any:
     return value
 
 
+def _check_tree(tree: dict, source: str, prefix: str = "") -> None:
+    """Check the keys of ``SCHEMA`` under ``prefix`` in ``tree`` (a whole config, or one section placed at
+    its path): unknown keys, missing keys, types, ranges and choices; numbers are normalised in place."""
+    where = f"{source}: " if source else ""
+    sections = _sections(defaults())
+    unknown = [k for k in leaf_keys(tree) if k not in SCHEMA and k not in sections]
+    if unknown:
+        raise ConfigError(f"{where}unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
+    for key, spec in SCHEMA.items():
+        if not key.startswith(prefix):
+            continue
+        node = tree
+        *parents, last = key.split(".")
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+            if not isinstance(node, dict):
+                raise ConfigError(f"{where}section {'.'.join(parents)} is missing or not a mapping of keys")
+        if last not in node:
+            raise ConfigError(f"{where}key {key} is missing")
+        try:
+            node[last] = check_value(key, node[last], spec)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}{exc}") from None
+
+
 def validate_config(config: dict, source: str) -> dict:
     """Check every key against ``SCHEMA`` (unknown keys, missing keys, types, ranges, choices); return it.
 
     Numbers given as integers where a float is expected are converted, so the saved config and the
     cache keys do not depend on how a value was typed.
     """
-    sections = _sections(defaults())
-    unknown = [k for k in leaf_keys(config) if k not in SCHEMA and k not in sections]
-    if unknown:
-        raise ConfigError(f"{source}: unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
-    for key, spec in SCHEMA.items():
-        node = config
-        *parents, last = key.split(".")
-        for p in parents:
-            node = node.get(p) if isinstance(node, dict) else None
-            if not isinstance(node, dict):
-                raise ConfigError(f"{source}: section {'.'.join(parents)} is missing or not a mapping of keys")
-        if last not in node:
-            raise ConfigError(f"{source}: key {key} is missing")
-        try:
-            node[last] = check_value(key, node[last], spec)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+    _check_tree(config, source)
     return config
 
 
 def validate_section(section: str, conf: dict) -> dict:
     """Check one section given from Python (e.g. ``"pairs"``) as ``validate_config`` checks a whole
-    config: unknown and missing keys, types, ranges and choices; return it."""
+    config; return it unchanged."""
     tree: dict = {}
     node = tree
     *parents, last = section.split(".")
     for p in parents:
         node = node.setdefault(p, {})
     node[last] = copy.deepcopy(conf)
-    prefix = section + "."
-    sections = _sections(defaults())
-    unknown = [k for k in leaf_keys(tree) if k not in SCHEMA and k not in sections]
-    if unknown:
-        raise ConfigError(f"unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
-    for key, spec in SCHEMA.items():
-        if not key.startswith(prefix):
-            continue
-        sub = key[len(prefix):].split(".")
-        value = conf
-        for part in sub:
-            if not isinstance(value, dict) or part not in value:
-                raise ConfigError(f"key {key} is missing")
-            value = value[part]
-        check_value(key, value, spec)
+    _check_tree(tree, "", section + ".")
     return conf
 
 

@@ -12,9 +12,11 @@ from __future__ import annotations
 import json
 import logging
 from collections import OrderedDict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from pipeline.cache import stage_key
@@ -26,21 +28,25 @@ from pipeline.matchers.base import FeatureMatcher, Matcher
 logger = logging.getLogger(__name__)
 
 
-class _ImageCache:
-    """Decoded images (or per-image features, for feature matchers), least recently used first out."""
+class ImageCache:
+    """Decoded images (or per-image features, for feature matchers) by name, least recently used first
+    out; ``loaded`` counts the images decoded so far (shared by the local and the Ray matching)."""
 
     def __init__(self, image_dir: Path, matcher: Matcher, size: int) -> None:
         self.image_dir, self.matcher, self.size = image_dir, matcher, size
         self.features = isinstance(matcher, FeatureMatcher)
         self.items: OrderedDict[str, Any] = OrderedDict()
+        self.loaded = 0
 
-    def get(self, name: str) -> Any:
+    def get(self, name: str, load: Callable[[], np.ndarray] | None = None) -> Any:
+        """The image (or its features) ``name``, read from ``image_dir`` (or by ``load``) on a miss."""
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
-        image = read_image(self.image_dir / name)
+        image = load() if load is not None else read_image(self.image_dir / name)
         item = self.matcher.extract(image) if self.features else image  # type: ignore[attr-defined]
         self.items[name] = item
+        self.loaded += 1
         if len(self.items) > self.size:
             self.items.popitem(last=False)
         return item
@@ -63,7 +69,7 @@ def run(
     signature = json.dumps(matcher.signature(), sort_keys=True, default=str)
     writer = MatchesWriter(out, signature)
     counts = {"matched": 0, "failed": 0, "resumed": 0}
-    cache = _ImageCache(image_dir, matcher, cache_size)
+    cache = ImageCache(image_dir, matcher, cache_size)
     finished = False
     try:
         todo = writer.todo(pairs, identities, counts)

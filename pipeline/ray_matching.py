@@ -46,7 +46,7 @@ import logging
 import os
 import tempfile
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,6 +63,7 @@ from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity
 from pipeline.io.pairs_file import Pair
+from pipeline.match_pairs import ImageCache
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
 
@@ -89,9 +90,8 @@ class PairWorker:
         cv2.setNumThreads(max(1, threads))
         self.matcher: Matcher = MatcherProvider({"matcher": matcher_config}).get()
         self.features = isinstance(self.matcher, FeatureMatcher)
-        self.exit_at, self.calls, self.loaded = exit_at, 0, 0
-        self.image_dir, self.cache_size = Path("."), 64
-        self.items: OrderedDict[str, Any] = OrderedDict()
+        self.exit_at, self.calls = exit_at, 0
+        self.cache = ImageCache(Path("."), self.matcher, 64)
 
     def signature(self) -> dict:
         """The matcher's signature (checked against the driver's before any pair is matched)."""
@@ -99,24 +99,15 @@ class PairWorker:
 
     def stats(self) -> dict[str, float]:
         """Cumulative counters of this actor: pairs asked for, images decoded (and extracted), CPU seconds."""
-        return {"pairs": self.calls, "images": self.loaded, "cpu_s": time.process_time()}
+        return {"pairs": self.calls, "images": self.cache.loaded, "cpu_s": time.process_time()}
 
     def prepare(self, image_dir: str, cache_size: int) -> None:
         """Start a scene: images come from ``image_dir``; the cache of the previous scene is dropped."""
-        self.image_dir, self.cache_size = Path(image_dir), max(2, int(cache_size))
-        self.items.clear()
+        self.cache.image_dir, self.cache.size = Path(image_dir), max(2, int(cache_size))
+        self.cache.items.clear()
 
     def _item(self, name: str, blob: Any) -> Any:
-        if name in self.items:
-            self.items.move_to_end(name)
-            return self.items[name]
-        image = _decode(name, ray.get(blob)) if blob is not None else read_image(self.image_dir / name)
-        item = self.matcher.extract(image) if self.features else image  # type: ignore[attr-defined]
-        self.items[name] = item
-        self.loaded += 1
-        if len(self.items) > self.cache_size:
-            self.items.popitem(last=False)
-        return item
+        return self.cache.get(name, (lambda: _decode(name, ray.get(blob))) if blob is not None else None)
 
     def match(self, a: str, b: str, blobs: list | None = None) -> tuple[bool, Any]:
         """Match one pair: ``(True, matches)``, or ``(False, message)`` when an image cannot be read.

@@ -41,31 +41,41 @@ def write_submission(path: str | Path, rows: list[Row], poses: dict[tuple[str, s
     write_csv_atomic(path, SUBMISSION_COLUMNS, submission_rows(rows, poses))
 
 
+def parse_pose(rec: dict[str, str]) -> Pose | None:
+    """The finite pose of a submission CSV record (``rotation_matrix``, ``translation_vector``), or None
+    (nan, malformed or missing)."""
+    try:
+        R = np.array([float(v) for v in (rec.get("rotation_matrix") or "").split(";")]).reshape(3, 3)
+        t = np.array([float(v) for v in (rec.get("translation_vector") or "").split(";")]).reshape(3)
+    except ValueError:
+        return None
+    return (R, t) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) else None
+
+
+def earlier_records(path: str | Path) -> list[dict[str, str]]:
+    """The records of an earlier submission CSV at ``path``; none when it is absent, and none (with a
+    warning) when it is unreadable, so a broken old file never stops a run."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            return list(csv.DictReader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)
+        return []
+
+
 def read_previous_submission(path: str | Path, rows: list[Row]) -> dict[tuple[str, str, str], Pose]:
     """The registered poses of an earlier submission at ``path`` for the rows of this run.
 
-    Rows with the fallback pose, rows this run does not expect and malformed rows are ignored; an
-    unreadable file gives nothing (with a warning), so a broken old file never stops a run.
+    Rows with the fallback pose, rows this run does not expect and malformed rows are ignored.
     """
-    path = Path(path)
-    if not path.is_file():
-        return {}
     wanted = {(r.image_path, r.dataset, r.scene): (r.dataset, r.scene, r.name) for r in rows}
     poses: dict[tuple[str, str, str], Pose] = {}
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            for rec in csv.DictReader(fh):
-                key = wanted.get((rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or ""))
-                if key is None:
-                    continue
-                try:
-                    R = np.array([float(v) for v in (rec.get("rotation_matrix") or "").split(";")]).reshape(3, 3)
-                    t = np.array([float(v) for v in (rec.get("translation_vector") or "").split(";")]).reshape(3)
-                except ValueError:
-                    continue
-                if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and not (np.array_equal(R, np.eye(3)) and not t.any()):
-                    poses[key] = (R, t)
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)
-        return {}
+    for rec in earlier_records(path):
+        key = wanted.get((rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or ""))
+        pose = parse_pose(rec) if key is not None else None
+        if pose is not None and not (np.array_equal(pose[0], np.eye(3)) and not pose[1].any()):
+            poses[key] = pose
     return poses

@@ -7,19 +7,13 @@ image without a pose gets ``nan`` (9 and 3 of them). Written atomically.
 
 from __future__ import annotations
 
-import csv
-import logging
 from pathlib import Path
-
-import numpy as np
 
 from pipeline.atomic import write_csv_atomic
 from pipeline.geometry import Pose
 from pipeline.imc2025.cluster import OUTLIERS
 from pipeline.imc2025.layout import IMC2025_COLUMNS, Imc2025Row
-from pipeline.submission import format_array
-
-logger = logging.getLogger(__name__)
+from pipeline.submission import earlier_records, format_array, parse_pose
 
 NAN_ROTATION = ";".join(["nan"] * 9)
 NAN_TRANSLATION = ";".join(["nan"] * 3)
@@ -43,34 +37,16 @@ def write_imc2025_submission(path: str | Path, rows: list[Imc2025Row], assigned:
     write_csv_atomic(path, IMC2025_COLUMNS, submission_rows(rows, assigned))
 
 
-def _pose(rec: dict[str, str]) -> Pose | None:
-    """The finite pose of a submission record, or None (nan or malformed)."""
-    try:
-        R = np.array([float(v) for v in (rec.get("rotation_matrix") or "").split(";")]).reshape(3, 3)
-        t = np.array([float(v) for v in (rec.get("translation_vector") or "").split(";")]).reshape(3)
-    except ValueError:
-        return None
-    return (R, t) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) else None
-
-
 def read_previous_imc2025(path: str | Path, rows: list[Imc2025Row]) -> Assigned:
     """The clustered rows (not ``outliers``) of an earlier IMC2025 submission at ``path`` for the rows of this run.
 
     Rows this run does not expect are ignored; an unreadable file gives nothing (with a warning).
     """
-    path = Path(path)
-    if not path.is_file():
-        return {}
     wanted = {(r.image_id, r.dataset, r.image): (r.dataset, r.name) for r in rows}
     out: Assigned = {}
-    try:
-        with open(path, newline="", encoding="utf-8") as fh:
-            for rec in csv.DictReader(fh):
-                key = wanted.get((rec.get("image_id") or "", rec.get("dataset") or "", rec.get("image") or ""))
-                scene = (rec.get("scene") or "").strip()
-                if key is not None and scene and scene != OUTLIERS:
-                    out[key] = (scene, _pose(rec))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
-        logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)
-        return {}
+    for rec in earlier_records(path):
+        key = wanted.get((rec.get("image_id") or "", rec.get("dataset") or "", rec.get("image") or ""))
+        scene = (rec.get("scene") or "").strip()
+        if key is not None and scene and scene != OUTLIERS:
+            out[key] = (scene, parse_pose(rec))
     return out
