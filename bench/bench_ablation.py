@@ -7,8 +7,8 @@ variant, so matching runs once per scene and the variants differ only in the sta
 (verification, database, mapping); the time column is the scene's total for that variant (cached
 stages count as ~0 s, so matching time appears only in the first variant).
 
-Variants (``VARIANTS``): ``base`` (the previous defaults: per-image cameras, one mapping attempt, no
-relaxed pass, threshold in original pixels) and each switch on its own, then ``all`` (every switch).
+Variants (``VARIANTS``): ``base`` (the first defaults: per-image cameras, one mapping attempt, no
+model merging, no relaxed pass, threshold in original pixels) and each switch on its own, then ``all`` (every switch).
 Leave-one-scene-out: for each real scene, the variant with the best mean over the *other* real scenes
 (IMC2023 + IMC2024 averaged) is chosen and its score on the held-out scene reported.
 
@@ -40,11 +40,13 @@ logger = logging.getLogger("bench_ablation")
 
 DEFAULT_TRAIN = REPO.parent / "shared" / "data" / "imc" / "train"
 BASE = ["cameras.mode=per_image", "cameras.fallback_per_image=false", "mapping.attempts=1",
-        "mapping.relaxed_pass=false", "mapping.final_ba=false", "verification.scale_threshold=false"]
+        "mapping.relaxed_pass=false", "mapping.final_ba=false", "verification.scale_threshold=false",
+        "mapping.merge_models=false"]
 SWITCHES = {
     "cameras_auto": ["cameras.mode=auto"],
     "cameras_auto_fallback": ["cameras.mode=auto", "cameras.fallback_per_image=true"],
     "attempts3": ["mapping.attempts=3"],
+    "merge_models": ["mapping.merge_models=true"],
     "relaxed_pass": ["mapping.relaxed_pass=true"],
     "final_ba": ["mapping.final_ba=true"],
     "scale_threshold": ["verification.scale_threshold=true"],

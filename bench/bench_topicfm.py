@@ -3,15 +3,19 @@
 Modes (each (variant, size, mode, device) runs in a FRESH subprocess, so its peak RSS
 ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` is its own):
 
-* ``before``: the path before the inference optimisations: the raw network (BatchNorm unfused,
-  NCHW), the whole 1/2 fine map, topic maps computed, fp32. The baseline of the ratios.
+* ``raw``: the network as loaded, without :meth:`TopicFM.prepare_for_inference`: BatchNorm unfused,
+  NCHW, no fused conv + GELU, the whole 1/2 fine map, topic maps computed, fp32. (The coarse
+  matching and the chunked fine refinement are today's code in every mode.)
 * ``after``: the matcher's fp32 path: ``prepare_for_inference()`` (BatchNorm folded into the
   convolutions, channels_last), the fine map only on the tiles holding the matches' windows, no
   topic maps.
 * ``bf16``: ``after`` under bfloat16 autocast (what ``precision: auto`` picks on an AMX /
   AVX-512 BF16 CPU).
 * ``authors``: only with ``--authors-src PATH`` (a checkout of github.com/TruongKhang/TopicFM;
-  nothing is downloaded): their ``src.models.topic_fm.TopicFM`` with the same weights, fp32.
+  nothing is downloaded): their ``src.models.topic_fm.TopicFM`` with the same weights, fp32. Their
+  imports must resolve in this interpreter (einops, yacs, loguru, kornia 0.6.x, the version
+  their requirements pin; ``timm`` is only imported by their ConvNeXt backbone, unused by TopicFM-fast
+  and TopicFM+). The ``this / authors`` column is the issue's ratio.
 
 Weights: published widths, random init (seed 0), every backbone convolution weight scaled by
 ``--weight-gain`` (default sqrt(6): PyTorch's default init shrinks the signal ~6x in variance per
@@ -46,7 +50,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = ("640x480", "1472x1104")
-MODES = ("before", "after", "bf16")
+MODES = ("raw", "after", "bf16")
 FIXTURES = REPO.parent / "shared" / "fixtures" / "topicfm_reference"
 DEFAULT_GAIN = 6**0.5
 
@@ -123,15 +127,15 @@ def build(mode: str, variant: str, gain: float, thr: float, device: str, authors
 
         return model, run_authors
     model = model.to(device)
-    if mode == "before":
-        model.sparse_fine_max_share = 0.0  # the whole fine map, as before
+    if mode == "raw":
+        model.sparse_fine_max_share = 0.0  # the whole fine map
     else:
         model.prepare_for_inference()
     dtype = torch.bfloat16 if mode == "bf16" else torch.float32
 
     def run(image0, image1):
         with torch.inference_mode(), torch.autocast(device, dtype=dtype, enabled=mode == "bf16"):
-            return model({"image0": image0, "image1": image1}, with_topics=mode == "before")
+            return model({"image0": image0, "image1": image1}, with_topics=mode == "raw")
 
     return model, run
 
@@ -191,21 +195,24 @@ def run_config(args: argparse.Namespace, variant: str, size: str, mode: str, dev
 
 
 def markdown(results: list[dict]) -> str:
-    """Markdown table; speed-up and RSS ratio against the ``before`` row of the same run."""
-    base = {(r["variant"], r["size"], r["device"]): r for r in results if r["mode"] == "before"}
+    """Markdown table; speed-up and RSS ratio against the ``raw`` row, time ratio to the ``authors`` row."""
+    base = {(r["variant"], r["size"], r["device"]): r for r in results if r["mode"] == "raw"}
+    authors = {(r["variant"], r["size"], r["device"]): r for r in results if r["mode"] == "authors"}
     lines = [
         "| variant | size | device | mode | matches | median s/pair | median CPU s/pair | peak RSS MB | peak CUDA MB"
-        " | speed-up vs before (wall / CPU) | RSS before / this |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|---|---|",
+        " | speed-up vs raw (wall / CPU) | RSS raw / this | this / authors (wall / CPU) |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---|---|---|",
     ]
     for r in results:
-        b = base.get((r["variant"], r["size"], r["device"]))
+        key = (r["variant"], r["size"], r["device"])
+        b, a = base.get(key), authors.get(key)
         speed = f"{b['median_s'] / r['median_s']:.2f}x / {b['median_cpu_s'] / r['median_cpu_s']:.2f}x" if b else ""
         ratio = f"{b['peak_rss_mb'] / r['peak_rss_mb']:.2f}x" if b else ""
+        vs_authors = f"{r['median_s'] / a['median_s']:.2f} / {r['median_cpu_s'] / a['median_cpu_s']:.2f}" if a else ""
         cuda = f"{r['peak_cuda_mb']:.0f}" if "peak_cuda_mb" in r else ""
         lines.append(
             f"| {r['variant']} | {r['size']} | {r['device']} | {r['mode']} | {r['matches']} | {r['median_s']:.2f} | "
-            f"{r['median_cpu_s']:.2f} | {r['peak_rss_mb']:.0f} | {cuda} | {speed} | {ratio} |"
+            f"{r['median_cpu_s']:.2f} | {r['peak_rss_mb']:.0f} | {cuda} | {speed} | {ratio} | {vs_authors} |"
         )
     return "\n".join(lines)
 
@@ -308,7 +315,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=["fast"], choices=["fast", "plus"])
     parser.add_argument("--sizes", nargs="+", default=list(SIZES))
     parser.add_argument("--modes", nargs="+", default=None, choices=[*MODES, "authors"],
-                        help="default: before after bf16 (+ authors with --authors-src)")
+                        help="default: raw after bf16 (+ authors with --authors-src)")
     parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when present")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--warmup", type=int, default=1)

@@ -99,6 +99,10 @@ mapping:
   abs_pose_min_num_inliers: 20
   ba_refine_principal_point: false
   attempts: 1               # incremental mappings with seeds seed, seed+1, ...: the best (most registered) is kept
+  merge_models: false       # align other models to the best one (shared images / verified matches), merge, re-triangulate, BA
+  merge:
+    min_inliers: 12         # correspondences agreeing with the similarity, and tracks spanning both parts, for a merge
+    max_relative_error: 0.05  # alignment error allowed, as a share of the point's depth
   relaxed_pass: false       # register leftover images into the best model with the relaxed thresholds below
   relaxed:                  # (this also merges models that connect to the best one)
     min_num_matches: 8      # only matters below verification.min_inliers (weaker pairs are not in the database)

@@ -40,3 +40,64 @@ def shift_fundamental(F: np.ndarray) -> np.ndarray:
     inv = np.linalg.inv(PIXEL_SHIFT)
     return inv.T @ F @ inv
 
+
+
+def fit_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity (s, R, t) with dst ~ s R src + t for (N, 3) point sets, N >= 3 (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_s, dst - mu_d
+    var_s = float((a * a).sum()) / len(src)
+    U, D, Vt = np.linalg.svd(b.T @ a / len(src))
+    sign = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        sign[2] = -1.0
+    R = U @ np.diag(sign) @ Vt
+    s = float((D * sign).sum() / var_s) if var_s > 0 else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def _sim3_inliers(src: np.ndarray, dst: np.ndarray, sim: tuple[float, np.ndarray, np.ndarray],
+                  scale_src: np.ndarray, scale_dst: np.ndarray, max_error: float) -> np.ndarray:
+    """Pairs within ``max_error`` relative error both ways (see :func:`ransac_sim3`)."""
+    s, R, t = sim
+    error = np.linalg.norm(dst - (s * src @ R.T + t), axis=1)
+    return error <= max_error * np.minimum(scale_dst, s * scale_src)
+
+
+def ransac_sim3(
+    src: np.ndarray, dst: np.ndarray, scale_src: np.ndarray, scale_dst: np.ndarray, max_error: float,
+    iterations: int = 1000, seed: int = 0,
+) -> tuple[tuple[float, np.ndarray, np.ndarray] | None, np.ndarray]:
+    """Robust similarity dst ~ s R src + t from 3-point samples; returns (s, R, t) refit on the inliers, inlier mask.
+
+    A pair is an inlier when its error is at most ``max_error`` times its scale in BOTH directions:
+    |dst - (s R src + t)| <= max_error * scale_dst and the same mapped back, <= max_error * s * scale_src
+    (scales: per point, e.g. its depth in each model, so that the threshold is relative). Both ways,
+    so that a transform shrinking everything onto a few points (s -> 0) cannot collect inliers.
+    (None, all False) when fewer than 3 points or no sample gives 3 inliers. Deterministic per ``seed``.
+    """
+    n = len(src)
+    none = np.zeros(n, dtype=bool)
+    if n < 3:
+        return None, none
+    rng = np.random.default_rng(seed)
+    best = none
+    for _ in range(iterations):
+        pick = rng.choice(n, 3, replace=False)
+        sim = fit_sim3(src[pick], dst[pick])
+        if not sim[0] > 0:
+            continue
+        inliers = _sim3_inliers(src, dst, sim, scale_src, scale_dst, max_error)
+        if inliers.sum() > best.sum():
+            best = inliers
+            if best.all():
+                break
+    if best.sum() < 3:
+        return None, none
+    for _ in range(2):  # refit on the inliers, then re-select with the refined transform
+        refined = _sim3_inliers(src, dst, fit_sim3(src[best], dst[best]), scale_src, scale_dst, max_error)
+        if refined.sum() < best.sum():
+            break
+        best = refined
+    s, R, t = fit_sim3(src[best], dst[best])
+    return (s, R, t), best

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from pipeline.merging import merge_models
+
 logger = logging.getLogger(__name__)
 
 def _incremental_options(conf: dict, seed: int, relaxed: bool = False) -> pycolmap.IncrementalPipelineOptions:
@@ -35,6 +37,15 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False) -> pycolm
         opts.mapper.abs_pose_min_inlier_ratio = float(r["abs_pose_min_inlier_ratio"])
         opts.mapper.abs_pose_max_error = float(r["abs_pose_max_error"])
         opts.mapper.max_reg_trials = int(r["max_reg_trials"])
+    return opts
+
+
+def _ba_options(conf: dict) -> pycolmap.BundleAdjustmentOptions:
+    """Options of the extra global bundle adjustments (merge, ``final_ba``): the mapper's threads and
+    principal-point setting (one thread keeps reruns byte-identical)."""
+    opts = pycolmap.BundleAdjustmentOptions()
+    opts.refine_principal_point = bool(conf["ba_refine_principal_point"])
+    opts.ceres.solver_options.num_threads = int(conf["num_threads"])
     return opts
 
 
@@ -114,8 +125,9 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
     """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section), replacing it
     atomically; return the models by index (0 = the most registered images).
 
-    Incremental mapping runs ``attempts`` times (different seeds) and keeps the best; then, with
-    ``relaxed_pass``, leftover images are registered into the best model with relaxed thresholds
+    Incremental mapping runs ``attempts`` times (different seeds) and keeps the best; with
+    ``merge_models``, other models that align with the best one are merged into it
+    (:mod:`pipeline.merging`); then, with ``relaxed_pass``, leftover images are registered into the best model with relaxed thresholds
     (merging the models they belong to); ``final_ba`` adds one more global bundle adjustment.
     """
     partial = out_dir.with_name(out_dir.name + ".partial")
@@ -126,6 +138,11 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
     scratch.mkdir()
     if conf["method"] == "incremental":
         models = _attempts(conf, database, image_dir, scratch)
+        if conf["merge_models"] and len(models) > 1:
+            m = conf["merge"]
+            models = merge_models(models, database, image_dir, scratch / "merge",
+                                  _incremental_options(conf, int(conf["seed"]), relaxed=True), _ba_options(conf),
+                                  int(m["min_inliers"]), float(m["max_relative_error"]), int(conf["seed"]))
         if conf["relaxed_pass"]:
             models = _relaxed_pass(conf, database, image_dir, scratch, models)
     elif conf["method"] == "global":
@@ -134,7 +151,7 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
         raise ValueError(f"mapping.method must be 'incremental' or 'global', got {conf['method']!r}")
     if conf["final_ba"] and models:
         best = models[best_model(models)]
-        pycolmap.bundle_adjustment(best, pycolmap.BundleAdjustmentOptions())
+        pycolmap.bundle_adjustment(best, _ba_options(conf))
     models = _ordered(models)
     shutil.rmtree(scratch)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.

@@ -1,11 +1,15 @@
 """Accuracy parts of mapping, each shown to have its effect on a synthetic scene: camera grouping and
-its per-image fallback, several mapping attempts, the relaxed pass that registers leftover images."""
+its per-image fallback, several mapping attempts, the relaxed pass that registers leftover images,
+the merging of models split by a weak link."""
 
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline import database, mapping
@@ -68,11 +72,22 @@ def verified_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def _database(root: Path, weaken: str | None, inliers: int, out: Path) -> Path:
-    """``database.db`` of the scene with the verified pairs of image ``weaken`` cut to ``inliers`` inliers."""
+def _database(root: Path, weaken: str | Callable[[tuple[str, str]], bool] | None, inliers: int, out: Path,
+              scramble: bool = False) -> Path:
+    """``database.db`` of the scene with the verified pairs of image ``weaken`` (or the pairs it
+    selects, when a predicate) cut to ``inliers`` inliers; ``scramble``: those inliers then pair
+    each keypoint of the first image with another one's partner (wrong matches)."""
     w = root / "w/synthetic/box-scene"
     infos = read_survey(w / "images.json")
-    verified = {p: ((F, inl[:inliers]) if weaken in p else (F, inl)) for p, (F, inl) in read_verified(w / "verified.h5").items()}
+    weak = weaken if callable(weaken) else (lambda p: weaken in p)
+
+    def cut(inl: np.ndarray) -> np.ndarray:
+        inl = inl[:inliers].copy()
+        if scramble:
+            inl[:, 1] = np.roll(inl[:, 1], len(inl) // 2)
+        return inl
+
+    verified = {p: ((F, cut(inl)) if weak(p) else (F, inl)) for p, (F, inl) in read_verified(w / "verified.h5").items()}
     pairs = read_pairs(w / "pairs.txt")
     database.write_database(out, camera_priors(infos, 1.2), read_keypoints(w / "keypoints.h5"),
                             read_merged_matches(w / "keypoints.h5", pairs), verified, camera_groups(infos, "per_size")[0])
@@ -101,3 +116,49 @@ def test_several_attempts_keep_the_best_seed(verified_scene: Path, tmp_path: Pat
     best = mapping.model_score(mapping.run({**conf, "attempts": 3}, db, images, tmp_path / "three"))
     assert best == max(single)
     shutil.rmtree(tmp_path / "three")
+
+
+def _max_relative_rotation_error(rec, labels: Path) -> float:
+    """Largest angle (degrees) between a model's and the ground truth's relative rotations, over image pairs."""
+    gt = {Path(r.image_path).name: np.array([float(v) for v in r.rotation_matrix.split(";")]).reshape(3, 3)
+          for r in pd.read_csv(labels).itertuples()}
+    poses = mapping.poses_by_name(rec)
+    names = sorted(poses)
+    worst = 0.0
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            rel = (poses[b][0] @ poses[a][0].T) @ (gt[b] @ gt[a].T).T
+            worst = max(worst, float(np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)))))
+    return worst
+
+
+@pytest.mark.slow
+def test_models_split_by_a_weak_link_are_merged(verified_scene: Path, tmp_path: Path) -> None:
+    names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
+    part = set(names[:5])
+    # Every pair across the two halves of the ring keeps 12 inliers: below min_num_matches (15), so the
+    # mapper cannot cross; the merge aligns the halves through those weak matches.
+    db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "split.db")
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+    conf = load_config(None, FAST)["mapping"]
+    split = mapping.run({**conf, "merge_models": False}, db, images, tmp_path / "split")
+    merged = mapping.run({**conf, "merge_models": True}, db, images, tmp_path / "merged")
+    assert len(split) == 2 and sorted(m.num_reg_images() for m in split.values()) == [5, 5]
+    assert len(merged) == 1 and merged[0].num_reg_images() == 10
+    labels = verified_scene / "data/train/train_labels.csv"
+    assert _max_relative_rotation_error(merged[0], labels) < 1.0
+    # A second run gives the same merged model (seeded alignment, one-thread adjustment).
+    again = mapping.run({**conf, "merge_models": True}, db, images, tmp_path / "again")
+    assert mapping.poses_by_name(again[0]).keys() == mapping.poses_by_name(merged[0]).keys()
+    for name, (R, t) in mapping.poses_by_name(again[0]).items():
+        assert np.array_equal(R, mapping.poses_by_name(merged[0])[name][0]) and np.array_equal(t, mapping.poses_by_name(merged[0])[name][1])
+
+
+@pytest.mark.slow
+def test_models_joined_only_by_wrong_matches_stay_apart(verified_scene: Path, tmp_path: Path) -> None:
+    names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
+    part = set(names[:5])
+    db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "wrong.db", scramble=True)
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m")
+    assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]

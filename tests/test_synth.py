@@ -384,6 +384,19 @@ def test_wide_baseline_arc(tmp_path: Path) -> None:
         assert abs(np.mean(steps)) == pytest.approx(step, rel=0.12)
 
 
+def test_gap_between_the_two_halves_of_the_arc(tmp_path: Path) -> None:
+    assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "6", "--size", "96x64", "--gap", "60"]) == 0
+    scene = synth.load_scene(tmp_path)
+    steps = np.abs(_azimuth_steps([scene.centre(n) for n in scene.names]))
+    assert steps[2] == pytest.approx(70, abs=4)  # views 2 -> 3: the 10 degree step plus the gap
+    assert np.all(np.abs(np.delete(steps, 2) - 10) < 4)
+    _, plain = synth.geometry.design_scene((0,), 6, (96, 64))
+    _, gapped = synth.geometry.design_scene((0,), 6, (96, 64), gap_deg=0.0)
+    assert all(np.array_equal(a.R, b.R) and np.array_equal(a.t, b.t) for a, b in zip(plain, gapped))  # no gap: unchanged
+    with pytest.raises(ValueError, match="gap"):
+        synth.geometry.design_scene((0,), 48, (96, 64), gap_deg=20.0)  # a full ring has no halves
+
+
 def test_many_views_cover_a_full_ring() -> None:
     _, views = synth.geometry.design_scene((0,), 48, (640, 480))
     steps = _azimuth_steps([-v.R.T @ v.t for v in views])

@@ -56,6 +56,8 @@ def cli(argv: list[str]) -> int:
     hard.add_argument("--cameras", type=int, default=1, help="intrinsics groups (view i in group i %% N, focal 1x..0.7x)")
     hard.add_argument("--wide-baseline", type=float, nargs="?", const=True, default=False, metavar="DEG",
                       help="arc step 25 degrees (or DEG) instead of 10")
+    hard.add_argument("--gap", type=float, default=0.0, metavar="DEG",
+                      help="DEG more degrees between the two halves of the arc: a weak link (not with --imc2025)")
     imc = parser.add_argument_group("IMC2025 dataset")
     imc.add_argument("--imc2025", action="store_true", help="write a flat IMC2025 dataset (train/<dataset>/*.png)")
     imc.add_argument("--scenes", type=int, default=3, help="scenes mixed in the dataset (default 3)")
@@ -64,6 +66,8 @@ def cli(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     options = {"texture": args.texture, "rotate_views": args.rotate_views, "cameras": args.cameras,
                "wide_baseline": args.wide_baseline}
+    if args.imc2025 and args.gap:
+        parser.error("--gap is for one scene, not with --imc2025")
     if args.imc2025:
         make_imc2025(args.out, n_scenes=args.scenes, n_distractors=args.distractors,
                      images_per_scene=8 if args.images is None else args.images, seed=args.seed,
@@ -72,5 +76,5 @@ def cli(argv: list[str]) -> int:
     else:
         make_scene(args.out, n_images=12 if args.images is None else args.images, seed=args.seed,
                    size=(640, 480) if args.size is None else args.size, dataset=args.dataset, scene=args.scene,
-                   **options)
+                   gap_deg=args.gap, **options)
     return 0

@@ -156,6 +156,7 @@ def make_scene(
     rotate_views: Sequence[int] | Mapping[int, int] | float | None = None,
     cameras: int = 1,
     wide_baseline: bool | float = False,
+    gap_deg: float = 0.0,
 ) -> SynthScene:
     """Render the synthetic scene into ``out_dir`` in IMC2023 layout and return its ground truth.
 
@@ -163,12 +164,13 @@ def make_scene(
     surfaces; ``rotate_views`` views rolled by 90/180/270 degrees about the optical axis (a fraction
     of the views, a list of indices or a mapping index -> degrees; image and pose rotate together);
     ``cameras`` intrinsics groups (view i in group i % cameras, focal 1x down to 0.7x);
-    ``wide_baseline`` arc step 25 degrees (or the number of degrees given) instead of 10.
+    ``wide_baseline`` arc step 25 degrees (or the number of degrees given) instead of 10;
+    ``gap_deg`` that many more degrees between the two halves of the arc (a weak link).
     """
     check_options(n_images, size, texture)
     key = (seed,)
     planes, views = design_scene(key, n_images, size, rotate_views=rotate_views, cameras=cameras,
-                                 wide_baseline=wide_baseline)
+                                 wide_baseline=wide_baseline, gap_deg=gap_deg)
     names = [f"{i:04d}.png" for i in range(n_images)]
     result = SynthScene.from_views(Path(out_dir), dataset, scene, (size[0], size[1]), seed, names, planes, views)
     result.image_dir.mkdir(parents=True, exist_ok=True)

@@ -240,18 +240,26 @@ def look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.nda
 
 
 def build_cameras(
-    rng: np.random.Generator, n_images: int, size: tuple[int, int], arc_step_deg: float = ARC_STEP_DEG
+    rng: np.random.Generator, n_images: int, size: tuple[int, int], arc_step_deg: float = ARC_STEP_DEG,
+    gap_deg: float = 0.0,
 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
-    """Shared intrinsics K and per-image (R, t) along the arc or ring described in the module docstring."""
+    """Shared intrinsics K and per-image (R, t) along the arc or ring described in the module docstring.
+
+    ``gap_deg``: extra azimuth between the first and the second half of an arc (a weak link).
+    """
     width, height = size
     focal = float(rng.uniform(1.05, 1.25)) * max(width, height)
     K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
     full_ring = n_images * arc_step_deg >= 360.0
+    if gap_deg and (full_ring or gap_deg < 0 or n_images * arc_step_deg + gap_deg >= 360.0):
+        raise ValueError(f"gap_deg={gap_deg}: a gap needs an arc shorter than the full ring "
+                         f"({n_images} views x {arc_step_deg} degrees + the gap < 360)")
     step = 360.0 / n_images if full_ring else arc_step_deg
     start = float(rng.uniform(0, 360))
     poses = []
     for i in range(n_images):
         offset = i * step if full_ring else (i - (n_images - 1) / 2) * step
+        offset += (gap_deg / 2) * (1 if 2 * i >= n_images else -1)
         azimuth = math.radians(start + offset + rng.uniform(-0.15, 0.15) * step)
         radius = RING_RADIUS_M + rng.uniform(-0.3, 0.3)
         z = 1.5 + 0.45 * math.sin(0.7 * i) + rng.uniform(-0.1, 0.1)
@@ -350,6 +358,7 @@ def design_scene(
     cameras: int = 1,
     wide_baseline: bool | float = False,
     texel_scale: float = 1.0,
+    gap_deg: float = 0.0,
 ) -> tuple[list[Plane], list[View]]:
     """Planes and views of one scene, drawn from the rng streams ``[*key, 0]`` (layout) and ``[*key, 3]`` (rotations).
 
@@ -357,7 +366,7 @@ def design_scene(
     """
     rng = np.random.default_rng([*key, 0])
     planes = build_planes(rng, texel_scale)
-    K, poses = build_cameras(rng, n_images, size, arc_step(wide_baseline))
+    K, poses = build_cameras(rng, n_images, size, arc_step(wide_baseline), gap_deg)
     factors = focal_factors(cameras)
     rotations = choose_rotations(rotate_views, n_images, np.random.default_rng([*key, 3]))
     views = []

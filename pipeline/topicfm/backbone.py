@@ -9,6 +9,10 @@ Inference speed-ups, none of which changes the state dict (loading stays strict,
 * :meth:`FPN.fuse` folds each eval-mode BatchNorm into the convolution before it (weights in
   float64, then rounded once: equal to conv -> BN up to float32 rounding); the folded weights are
   non-persistent buffers, dropped again when a state dict is loaded;
+* a folded block runs as ONE oneDNN convolution with the GELU as its post-op
+  (``torch.ops.mkldnn._convolution_pointwise``, what torch.compile emits on CPU) instead of a
+  convolution and a separate pass over its output; where that op is missing (another build, a GPU)
+  the plain convolution and GELU run instead;
 * :meth:`FPN.set_channels_last` keeps every map in channels_last (NHWC) memory, the layout the
   oneDNN convolutions run fastest in (and the one bf16/AMX kernels expect);
 * :meth:`FPN.encode` computes only what the coarse stage needs (bottom-up path and the 1/8 top-down
@@ -22,6 +26,25 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+_CONV_GELU = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
+
+
+def conv_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: tuple[int, int],
+              padding: tuple[int, int]) -> torch.Tensor:
+    """GELU(conv2d(x, weight, bias)) (exact erf GELU), fused into one oneDNN call on CPU when available.
+
+    Follows a CPU autocast the way F.conv2d does (input, weight and bias in the autocast dtype).
+    """
+    if _CONV_GELU is None or x.device.type != "cpu" or not torch.backends.mkldnn.enabled:
+        return F.gelu(F.conv2d(x, weight, bias, stride, padding))
+    if torch.is_autocast_enabled("cpu"):
+        dtype = torch.get_autocast_dtype("cpu")
+        x, weight, bias = x.to(dtype), weight.to(dtype), bias.to(dtype)
+    elif x.dtype != weight.dtype:
+        raise TypeError(f"input {x.dtype} and weight {weight.dtype} differ")
+    return _CONV_GELU(x, weight, bias, list(padding), list(stride), [1, 1], 1, "gelu", [], "none")
+
 
 # Tiles of the on-demand fine map: FINE_TILE x FINE_TILE pixels of the 1/2 map (8 x 8 coarse cells).
 FINE_TILE = 32
@@ -98,9 +121,9 @@ class ConvBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, padding: int | None = None) -> torch.Tensor:
         """Apply conv, norm and activation; ``padding`` overrides the conv's (0: 'valid', for tiles)."""
-        pad = self.conv.padding if padding is None else padding
+        pad = self.conv.padding if padding is None else (padding, padding)
         if self.fused:
-            return self.act(F.conv2d(x, self.fused_weight, self.fused_bias, self.conv.stride, pad))
+            return conv_gelu(x, self.fused_weight, self.fused_bias, self.conv.stride, pad)
         if padding is None:
             return self.act(self.norm(self.conv(x)))
         return self.act(self.norm(F.conv2d(x, self.conv.weight, None, self.conv.stride, pad)))
