@@ -7,8 +7,8 @@ Modes (each (variant, size, mode, device) runs in a FRESH subprocess, so its pea
   NCHW, no fused conv + GELU, the whole 1/2 fine map, topic maps computed, fp32. (The coarse
   matching and the chunked fine refinement are today's code in every mode.)
 * ``after``: the matcher's fp32 path: ``prepare_for_inference()`` (BatchNorm folded into the
-  convolutions, channels_last), the fine map only on the tiles holding the matches' windows, no
-  topic maps.
+  convolutions, channels_last, each convolution and its GELU one oneDNN call), the fine map only on
+  the tiles holding the matches' windows (when they are at most 70% of the map), no topic maps.
 * ``bf16``: ``after`` under bfloat16 autocast (what ``precision: auto`` picks on an AMX /
   AVX-512 BF16 CPU).
 * ``authors``: only with ``--authors-src PATH`` (a checkout of github.com/TruongKhang/TopicFM;
