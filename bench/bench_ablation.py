@@ -2,9 +2,9 @@
 
 Scenes: every scene of the shared dev folder (real) and harder synthetic scenes the project renders
 itself (``--synthetic``: low texture, views rotated 90/180/270 degrees, two cameras of different focal
-length, a 48-view ring, a wide-baseline arc). Each scene has one work folder shared by every
-variant, so matching runs once per scene and the variants differ only in the stages after it
-(verification, database, mapping); the time column is the scene's total for that variant (cached
+length, a 48-view ring, a wide-baseline arc, an arc with a 180 degree gap between its halves). Each
+scene has one work folder shared by every variant, so matching runs once per scene and the variants
+differ only in the stages after it (verification, database, mapping); the time column is the scene's total for that variant (cached
 stages count as ~0 s, so matching time appears only in the first variant).
 
 Variants (``VARIANTS``): ``base`` (the first defaults: per-image cameras, one mapping attempt, no
@@ -59,6 +59,7 @@ SYNTHETIC = {
     "two-cameras": {"n_images": 12, "cameras": 2},
     "ring48": {"n_images": 48},
     "wide-baseline": {"n_images": 10, "wide_baseline": True},
+    "arc-gap": {"n_images": 12, "gap_deg": 180.0},
 }
 
 

@@ -103,6 +103,7 @@ mapping:
   merge:
     min_inliers: 12         # correspondences agreeing with the similarity, and tracks spanning both parts, for a merge
     max_relative_error: 0.05  # alignment error allowed, as a share of the point's depth
+    min_num_matches: 8      # verified pairs with at least this many inliers make tracks when the merged model is triangulated
   relaxed_pass: false       # register leftover images into the best model with the relaxed thresholds below
   relaxed:                  # (this also merges models that connect to the best one)
     min_num_matches: 8      # only matters below verification.min_inliers (weaker pairs are not in the database)

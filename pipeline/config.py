@@ -116,6 +116,7 @@ SCHEMA: dict[str, Spec] = {
     "mapping.merge_models": BOOL,
     "mapping.merge.min_inliers": _int(3),
     "mapping.merge.max_relative_error": _num(0.0001, 1.0),
+    "mapping.merge.min_num_matches": _int(1),
     "mapping.relaxed_pass": BOOL,
     "mapping.relaxed.min_num_matches": _int(1),
     "mapping.relaxed.abs_pose_min_num_inliers": _int(3),

@@ -99,5 +99,6 @@ def ransac_sim3(
         if refined.sum() < best.sum():
             break
         best = refined
-    s, R, t = fit_sim3(src[best], dst[best])
-    return (s, R, t), best
+    sim = fit_sim3(src[best], dst[best])
+    final = _sim3_inliers(src, dst, sim, scale_src, scale_dst, max_error)
+    return (sim, final) if final.sum() >= 3 else (None, none)

@@ -140,8 +140,9 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
         models = _attempts(conf, database, image_dir, scratch)
         if conf["merge_models"] and len(models) > 1:
             m = conf["merge"]
-            models = merge_models(models, database, image_dir, scratch / "merge",
-                                  _incremental_options(conf, int(conf["seed"]), relaxed=True), _ba_options(conf),
+            triangulation = _incremental_options(conf, int(conf["seed"]))
+            triangulation.min_num_matches = int(m["min_num_matches"])
+            models = merge_models(models, database, image_dir, scratch / "merge", triangulation, _ba_options(conf),
                                   int(m["min_inliers"]), float(m["max_relative_error"]), int(conf["seed"]))
         if conf["relaxed_pass"]:
             models = _relaxed_pass(conf, database, image_dir, scratch, models)

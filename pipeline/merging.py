@@ -15,7 +15,10 @@ depth in each model, so it does not depend on the models' arbitrary scales). The
 model's images are added to the target with transformed poses, every point is triangulated again
 from the database with the poses fixed, and one global bundle adjustment refines the result. The
 merge is kept only when the re-triangulated model has enough tracks that span both parts (a wrong
-alignment leaves the weak-link matches without a consistent point).
+alignment leaves the weak-link matches without a consistent point) and its mean reprojection error
+after the adjustment is at most MAX_ERROR_GROWTH times the worse of the two models'; a COLMAP
+error during the merge leaves the models as they were. A camera shared by the two parts starts
+from the best model's estimate (logged when the focal lengths differ by more than 2%).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from pipeline.geometry import ransac_sim3
 logger = logging.getLogger(__name__)
 
 MIN_INLIER_RATIO = 0.3  # of the correspondences, for an alignment to count
+MAX_ERROR_GROWTH = 1.5  # merged mean reprojection error allowed, relative to the worse of the two models
 Models = dict[int, pycolmap.Reconstruction]
 
 
@@ -125,6 +129,57 @@ def _spanning_tracks(rec: pycolmap.Reconstruction, part: set[int]) -> int:
     return n
 
 
+def _merge_one(
+    target: pycolmap.Reconstruction,
+    other: pycolmap.Reconstruction,
+    pairs: list[tuple[int, int, np.ndarray]],
+    database: Path,
+    image_dir: Path,
+    out: Path,
+    options: pycolmap.IncrementalPipelineOptions,
+    ba_options: pycolmap.BundleAdjustmentOptions,
+    min_inliers: int,
+    max_relative_error: float,
+    seed: int,
+) -> pycolmap.Reconstruction | None:
+    """``other`` merged into ``target`` (a new model), or None when the merge is not supported (logged)."""
+    size = other.num_reg_images()
+    src, dst, depth_src, depth_dst = correspondences(target, other, pairs)
+    sim, inliers = ransac_sim3(src, dst, depth_src, depth_dst, max_relative_error, seed=seed)
+    n_in = int(inliers.sum())
+    if sim is None or n_in < min_inliers or n_in < MIN_INLIER_RATIO * len(src):
+        logger.info("merge: model of %d images not aligned (%d of %d correspondences agree)", size, n_in, len(src))
+        return None
+    for cid, cam in other.cameras.items():  # a camera shared by both parts keeps the target's estimate
+        if cid in target.cameras and abs(cam.mean_focal_length() / target.cameras[cid].mean_focal_length() - 1) > 0.02:
+            logger.info("merge: camera %d has focal %.1f in the best model and %.1f in the other; "
+                        "the adjustment starts from the best model's", cid, target.cameras[cid].mean_focal_length(),
+                        cam.mean_focal_length())
+    out.mkdir(parents=True)
+    before = max(target.compute_mean_reprojection_error(), other.compute_mean_reprojection_error())
+    try:
+        merged = pycolmap.triangulate_points(_combined(target, other, sim), str(database), str(image_dir), str(out),
+                                             clear_points=True, options=options)
+        spanning = _spanning_tracks(merged, _registered(target))
+        if spanning < min_inliers:
+            logger.info("merge: model of %d images aligned (%d inliers) but only %d tracks span both; not merged",
+                        size, n_in, spanning)
+            return None
+        pycolmap.bundle_adjustment(merged, ba_options)
+    except (RuntimeError, ValueError) as exc:  # a failed COLMAP check: keep the models as they were
+        logger.warning("merge: model of %d images not merged: %s", size, exc)
+        return None
+    error = merged.compute_mean_reprojection_error()
+    if not error <= MAX_ERROR_GROWTH * before:
+        logger.info("merge: model of %d images not merged: mean reprojection error %.2f px after the merge, "
+                    "%.2f px before", size, error, before)
+        return None
+    logger.info("merge: model of %d images merged into the best one (%d inliers of %d, %d spanning tracks, "
+                "%.2f px): %d -> %d images", size, n_in, len(src), spanning, error, target.num_reg_images(),
+                merged.num_reg_images())
+    return merged
+
+
 def merge_models(
     models: Models,
     database: Path,
@@ -151,28 +206,14 @@ def merge_models(
     pairs = read_inlier_pairs(database)
     kept: list[pycolmap.Reconstruction] = []
     for n, other in enumerate(rest):
-        src, dst, depth_src, depth_dst = correspondences(target, other, pairs)
-        sim, inliers = ransac_sim3(src, dst, depth_src, depth_dst, max_relative_error, seed=seed)
-        n_in = int(inliers.sum())
-        if sim is None or n_in < min_inliers or n_in < MIN_INLIER_RATIO * len(src):
-            logger.info("merge: model of %d images not aligned (%d of %d correspondences agree)",
-                        other.num_reg_images(), n_in, len(src))
+        if _registered(other) <= _registered(target):
+            continue  # nothing of its own: dropped
+        merged = _merge_one(target, other, pairs, database, image_dir, work / f"merge-{n}", options, ba_options,
+                            min_inliers, max_relative_error, seed)
+        if merged is None:
             kept.append(other)
-            continue
-        out = work / f"merge-{n}"
-        out.mkdir(parents=True)
-        merged = pycolmap.triangulate_points(_combined(target, other, sim), str(database), str(image_dir), str(out),
-                                             clear_points=True, options=options)
-        spanning = _spanning_tracks(merged, _registered(target))
-        if spanning < min_inliers:
-            logger.info("merge: model of %d images aligned (%d inliers) but only %d tracks span both; not merged",
-                        other.num_reg_images(), n_in, spanning)
-            kept.append(other)
-            continue
-        pycolmap.bundle_adjustment(merged, ba_options)
-        logger.info("merge: model of %d images merged into the best one (%d inliers of %d, %d spanning tracks): %d -> %d images",
-                    other.num_reg_images(), n_in, len(src), spanning, target.num_reg_images(), merged.num_reg_images())
-        target = merged
+        else:
+            target = merged
     names = {target.images[i].name for i in _registered(target)}
     kept = [m for m in kept if not {m.images[i].name for i in _registered(m)} <= names]
     return {0: target, **{i + 1: m for i, m in enumerate(kept)}}

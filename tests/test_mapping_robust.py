@@ -162,3 +162,23 @@ def test_models_joined_only_by_wrong_matches_stay_apart(verified_scene: Path, tm
     images = verified_scene / "data/train/synthetic/box-scene/images"
     models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m")
     assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
+
+
+@pytest.mark.slow
+def test_a_failed_merge_keeps_the_models(verified_scene: Path, tmp_path: Path, monkeypatch) -> None:
+    import pycolmap
+
+    from pipeline import merging
+
+    names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
+    part = set(names[:5])
+    db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "split.db")
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+
+    def failing(*args, **kwargs):
+        raise RuntimeError("Check failed: triangulation")
+
+    monkeypatch.setattr(merging.pycolmap, "triangulate_points", failing)
+    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m")
+    assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
+    assert all(isinstance(m, pycolmap.Reconstruction) for m in models.values())

@@ -213,6 +213,27 @@ def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.Lo
     assert "'topics' skipped" in caplog.text and "missing.ckpt" in caplog.text
 
 
+def test_topics_and_the_matcher_agree_on_where_topicfm_comes_from(tmp_path: Path) -> None:
+    from pipeline.matchers.provider import MatcherProvider, topicfm_source
+    from pipeline.pairs.topics import topicfm_available
+
+    present = tmp_path / "w.ckpt"
+    present.write_bytes(b"x")
+    base = defaults("matcher.topicfm")
+    cases = {  # (weights, random_init) -> source
+        (str(present), False): "weights", (str(present), True): "weights",
+        (None, True): "random", (None, False): None,
+        ("missing.ckpt", True): None,  # a named file that is missing is never replaced by random weights
+        ("missing.ckpt", False): None,
+    }
+    for (weights, random_init), expected in cases.items():
+        tconf = {**base, "weights": weights, "random_init": random_init}
+        assert topicfm_source(tconf) == expected and topicfm_available(tconf) == (expected is not None)
+    config = load_config(None, ["matcher.name=topicfm", "matcher.topicfm.weights=missing.ckpt",
+                                "matcher.topicfm.random_init=true"])
+    assert MatcherProvider(config).get().name == "sift"  # the matcher falls back the same way
+
+
 def test_unknown_strategy_or_key_is_a_clear_error(arc) -> None:
     scene, _ = arc
     with pytest.raises(ValueError, match="pairs.strategies=.*netvlad.*must be a list of exhaustive"):

@@ -325,8 +325,11 @@ def test_one_exp_logsumexp_falls_back_on_wide_similarities() -> None:
 # bf16 against fp32 on the fixture pair (prepared model both; bench/bench_topicfm.py --agreement):
 # fast kept 93.6% of the coarse matches, refined keypoints moved by median 0.023 px, 96.6% within 1 px;
 # plus (its coarse transformer stays fp32) 93.3%, median 0.030 px, 96.4% within 1 px. Bounds a little
-# beyond. No bound on the maximum: a refined keypoint stays in its 5x5 window at 1/2 resolution, so
-# the largest move (7.8 px of the 8 possible, one keypoint of 94) says nothing about the rest.
+# beyond. Before the fused conv + GELU (one rounding to bf16 per block instead of two) these were
+# 95.7% / 95.0%, max move 3.0 / 4.0 px: two of 94 matches, while on the 10k-match 1472 pair the fused
+# path agrees better (99.1% vs 98.9%, p99 2.1 vs 2.3 px). So the maximum is not bounded any more: a
+# refined keypoint stays in its 5x5 window at 1/2 resolution (8 px at most), and the largest move of
+# one keypoint of 94 (7.8 px) says nothing about the rest; the share within 1 px does.
 BF16_BOUNDS = {"fast": (0.92, 0.04, 0.94), "plus": (0.92, 0.1, 0.94)}  # min share, max median px, min share <= 1 px
 
 

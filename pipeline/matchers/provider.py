@@ -13,6 +13,16 @@ from pipeline.matchers.base import Matcher
 logger = logging.getLogger(__name__)
 
 
+def topicfm_source(topicfm_conf: dict) -> str | None:
+    """Where a TopicFM model for the ``matcher.topicfm`` settings comes from: ``"weights"`` (the file
+    exists), ``"random"`` (no weights path and ``random_init``) or None (a path that does not exist:
+    the SIFT fallback; ``random_init`` never stands in for weights the config names)."""
+    weights = topicfm_conf["weights"]
+    if weights:
+        return "weights" if Path(str(weights)).is_file() else None
+    return "random" if topicfm_conf["random_init"] else None
+
+
 class WeightsError(ValueError):
     """A TopicFM weights file that exists but cannot be used; the message names the file and the problem."""
 
@@ -45,13 +55,14 @@ class MatcherProvider:
             return load_matcher(conf["name"], **conf[conf["name"]])
         tconf = dict(conf["topicfm"])
         weights = tconf["weights"]
-        if weights and Path(str(weights)).is_file():
+        source = topicfm_source(tconf)
+        if source == "weights":
             try:
                 return load_matcher("topicfm", **tconf)  # resolves device "auto" itself
             except (ValueError, OSError) as exc:  # unreadable or mismatched checkpoint: never silently SIFT
                 message = str(exc) if str(weights) in str(exc) else f"{weights}: {exc}"
                 raise WeightsError(f"cannot use the TopicFM weights (matcher.topicfm.weights): {message}") from None
-        if not weights and tconf["random_init"]:
+        if source == "random":
             return load_matcher("topicfm", **tconf)  # benchmarks: published widths, random weights
         message = (f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
                    "falling back to SIFT")

@@ -10,15 +10,16 @@ import numpy as np
 from pipeline.images import read_image
 from pipeline.io.pairs_file import Pair
 from pipeline.matchers import load_matcher
+from pipeline.matchers.provider import topicfm_source
 from pipeline.pairs.similarity import pairs_from_similarity
 
 logger = logging.getLogger(__name__)
 
 
 def topicfm_available(topicfm_conf: dict) -> bool:
-    """True when the ``matcher.topicfm`` settings can build a model (weights file present, or random_init)."""
-    weights = topicfm_conf["weights"]
-    return (bool(weights) and Path(str(weights)).is_file()) or bool(topicfm_conf["random_init"])
+    """True when the ``matcher.topicfm`` settings build a model, by the matcher's own rule (see
+    :func:`pipeline.matchers.provider.topicfm_source`)."""
+    return topicfm_source(topicfm_conf) is not None
 
 
 def topic_pairs(image_dir: Path, names: list[str], conf: dict, topicfm_conf: dict) -> list[Pair] | None:
@@ -28,8 +29,6 @@ def topic_pairs(image_dir: Path, names: list[str], conf: dict, topicfm_conf: dic
         logger.warning("pairs strategy 'topics' skipped: no TopicFM weights at %r (matcher.topicfm.weights)",
                        tconf["weights"])
         return None
-    if not (tconf["weights"] and Path(str(tconf["weights"])).is_file()):
-        tconf["weights"] = None
     matcher = load_matcher("topicfm", **tconf)
     theta = np.stack([np.asarray(matcher.image_topics(read_image(Path(image_dir) / n)), np.float64) for n in names])
     return pairs_from_similarity(names, theta @ theta.T, top_k=int(conf["top_k"]))

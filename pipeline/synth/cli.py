@@ -68,6 +68,8 @@ def cli(argv: list[str]) -> int:
                "wide_baseline": args.wide_baseline}
     if args.imc2025 and args.gap:
         parser.error("--gap is for one scene, not with --imc2025")
+    if not 0.0 <= args.gap < 360.0:  # also rejects nan
+        parser.error(f"--gap must be in [0, 360) degrees, got {args.gap}")
     if args.imc2025:
         make_imc2025(args.out, n_scenes=args.scenes, n_distractors=args.distractors,
                      images_per_scene=8 if args.images is None else args.images, seed=args.seed,

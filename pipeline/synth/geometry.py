@@ -251,7 +251,7 @@ def build_cameras(
     focal = float(rng.uniform(1.05, 1.25)) * max(width, height)
     K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
     full_ring = n_images * arc_step_deg >= 360.0
-    if gap_deg and (full_ring or gap_deg < 0 or n_images * arc_step_deg + gap_deg >= 360.0):
+    if gap_deg != 0.0 and not (gap_deg > 0 and not full_ring and n_images * arc_step_deg + gap_deg < 360.0):
         raise ValueError(f"gap_deg={gap_deg}: a gap needs an arc shorter than the full ring "
                          f"({n_images} views x {arc_step_deg} degrees + the gap < 360)")
     step = 360.0 / n_images if full_ring else arc_step_deg

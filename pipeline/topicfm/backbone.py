@@ -30,19 +30,21 @@ from torch import nn
 _CONV_GELU = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
 
-def conv_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, stride: tuple[int, int],
+def conv_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: tuple[int, int],
               padding: tuple[int, int]) -> torch.Tensor:
-    """GELU(conv2d(x, weight, bias)) (exact erf GELU), fused into one oneDNN call on CPU when available.
+    """GELU(conv2d(x, weight, bias)) (exact erf GELU), fused into one oneDNN call on CPU when possible.
 
     Follows a CPU autocast the way F.conv2d does (input, weight and bias in the autocast dtype).
+    The plain path runs instead where the fused op does not apply: no such op in this build, not
+    on CPU, dtypes other than float32 / bfloat16, or gradients needed (the op has no backward).
     """
-    if _CONV_GELU is None or x.device.type != "cpu" or not torch.backends.mkldnn.enabled:
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    if (_CONV_GELU is None or x.device.type != "cpu" or not torch.backends.mkldnn.enabled
+            or dtype not in (torch.float32, torch.bfloat16)
+            or (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))):
         return F.gelu(F.conv2d(x, weight, bias, stride, padding))
-    if torch.is_autocast_enabled("cpu"):
-        dtype = torch.get_autocast_dtype("cpu")
-        x, weight, bias = x.to(dtype), weight.to(dtype), bias.to(dtype)
-    elif x.dtype != weight.dtype:
-        raise TypeError(f"input {x.dtype} and weight {weight.dtype} differ")
+    x, weight = x.to(dtype), weight.to(dtype)
+    bias = None if bias is None else bias.to(dtype)
     return _CONV_GELU(x, weight, bias, list(padding), list(stride), [1, 1], 1, "gelu", [], "none")
 
 

@@ -17,7 +17,7 @@ Two implementations with the same result:
   argmax of P_c is argmax_i (2 s_ij - lse_row_i), found in pass 1 too, and the row argmax is
   argmax_j (2 s_ij - lse_col_j), which pass 2 finds only for the rows that are some column's best
   with P_c > thr (the only rows that can hold a match). Memory is
-  O(chunk * S) instead of O(L * S); the matched confidences equal the full matrix's to float32
+  O((chunk + L / chunk) * S) instead of O(L * S); the matched confidences equal the full matrix's to float32
   rounding (measured <= 3e-5 on the fixtures, the matches themselves identical).
 """
 
@@ -87,8 +87,8 @@ def _chunk_logsumexp_one_exp(s: torch.Tensor, work: torch.Tensor) -> tuple[torch
 
     E = exp(s - m_row) gives the row sums; the column sums are w^T E with w_i = exp(m_i - M),
     M the chunk maximum: a vector-matrix product instead of a column max and a second exp pass.
-    Terms that underflow in float32 are each below 1.2e-38, so a column sum of at least
-    SAFE_COLUMN_SUM has lost less than 1e-5 of itself (1024 rows); when any column sum is smaller
+    Terms below exp(MIN_EXPONENT) = 1.6e-38 are counted as that (or lost to float32 underflow), so a
+    column sum of at least SAFE_COLUMN_SUM is off by less than 2e-5 of itself (1024 rows); when any column sum is smaller
     (features with a very wide similarity range) the chunk's columns are redone exactly.
     """
     row_max = s.amax(dim=1)
@@ -146,6 +146,9 @@ def _chunked_mutual_matches(
     """:func:`chunked_mutual_matches` on float32 features."""
     n0, n1 = feat0.shape[0], feat1.shape[0]
     device = feat0.device
+    if n0 == 0 or n1 == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return empty, empty.clone(), torch.zeros(0, device=device)
     chunk = max(1, min(chunk, n0))
     sim_buf = torch.empty(chunk, n1, device=device)
     work_buf = torch.empty(chunk, n1, device=device)
