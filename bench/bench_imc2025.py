@@ -44,11 +44,11 @@ if str(REPO) not in sys.path:
 from pipeline.atomic import write_csv_atomic  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.images import list_images, read_survey  # noqa: E402
-from pipeline.imc2025 import OUTLIERS, detect_imc2025, graph_components, run_imc2025  # noqa: E402
+from pipeline.images import list_images  # noqa: E402
+from pipeline.imc2025 import OUTLIERS, detect_imc2025, run_imc2025  # noqa: E402
 from pipeline.imc2025.picture import draw_dataset_graph  # noqa: E402
+from pipeline.imc2025.run import verified_components  # noqa: E402
 from pipeline.imc2025.submission import Assigned, write_imc2025_submission  # noqa: E402
-from pipeline.io.verified_h5 import read_verified  # noqa: E402
 from pipeline.mapping import load_models, poses_by_name  # noqa: E402
 from pipeline.synth.imc2025 import IMC2025_LABEL_COLUMNS, IMC2025_THRESHOLD_COLUMNS, NAN_ROTATION, NAN_TRANSLATION  # noqa: E402
 
@@ -98,12 +98,7 @@ def one_cluster(work: Path, names: list[str]) -> Assigned:
 
 def components(work: Path, split_work: Path, config: dict) -> Assigned:
     """Connected components of the verified graph as clusters; poses of each component's largest model."""
-    verified = read_verified(work / DATASET / "all" / "verified.h5")
-    names = sorted(read_survey(work / DATASET / "all" / "images.json"))
-    edges = {p: len(inliers) for p, (_, inliers) in verified.items()}
-    found = graph_components(names, edges, int(config["mapping"]["min_num_matches"]))
-    big = [c for c in found if len(c) >= max(int(config["imc2025"]["min_cluster_size"]),
-                                             int(config["imc2025"]["min_model_size"]))]
+    _, big = verified_components(work / DATASET / "all", config)
     out: Assigned = {}
     for k, comp in enumerate(big):  # the same order and numbering as the split run's component<k>
         models = load_models(split_work / DATASET / f"component{k}" / "sparse")

@@ -5,10 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from pipeline.config import CAMERA_MODES
 from pipeline.images import ImageInfo
 
-__all__ = ["CAMERA_MODES", "CameraPrior", "camera_groups", "camera_priors"]
+__all__ = ["CameraPrior", "camera_groups", "camera_priors"]
 
 
 @dataclass(frozen=True)

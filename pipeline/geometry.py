@@ -12,6 +12,7 @@ import numpy as np
 Pose = tuple[np.ndarray, np.ndarray]  # world-to-camera (R 3x3, t 3): x_cam = R x_world + t
 
 PIXEL_SHIFT = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])  # ours -> COLMAP's pixels
+_PIXEL_SHIFT_INV = np.linalg.inv(PIXEL_SHIFT)
 
 
 def estimate_fundamental(
@@ -37,9 +38,7 @@ def estimate_fundamental(
 
 def shift_fundamental(F: np.ndarray) -> np.ndarray:
     """Express F (pixel centres at integers) in COLMAP's corner-origin coordinates: T^-T F T^-1."""
-    inv = np.linalg.inv(PIXEL_SHIFT)
-    return inv.T @ F @ inv
-
+    return _PIXEL_SHIFT_INV.T @ F @ _PIXEL_SHIFT_INV
 
 
 def fit_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

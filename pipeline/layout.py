@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import logging
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,6 +65,7 @@ class DataLayout:
     scenes: list[SceneInput]
     rows: list[Row]
     sample_submission: Path | None = None
+    all_rows: list[Row] = field(default_factory=list)  # every scene's rows, before a ``scenes`` selection
 
     def describe(self) -> str:
         """A one-line description for the log."""
@@ -100,33 +102,49 @@ def _scene_dirs(split_dir: Path, kind: str) -> list[tuple[str, str, Path]]:
     return [(d.name, s.name, s) for d in _subdirs(split_dir) for s in _subdirs(d)]
 
 
-def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
-    """Read (image_path, dataset, scene) rows of an IMC2023/2024 sample_submission.csv, checking its columns."""
+def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: Callable[[list[str]], None],
+                  encoding: str = "utf-8") -> list[list[str]]:
+    """The stripped values of ``columns`` in every row of a CSV (``what`` names the file kind in errors).
+
+    ``check_header`` gets the header's columns and raises for a wrong one. A LayoutError names the
+    file (and the line) for an empty value, a file that is not UTF-8 text, a CSV syntax error, or
+    a header with no rows.
+    """
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding=encoding) as fh:
             reader = csv.DictReader(fh)
-            columns = reader.fieldnames or []
-            if "image_id" in columns and "image" in columns:
-                raise LayoutError(f"{path}: this is an IMC2025 sample submission (image_id, image columns), but the images "
-                                  "are not in the IMC2025 layout (train/ or test/<dataset>/<images>)")
-            missing = [c for c in ("image_path", "dataset", "scene") if c not in columns]
-            if missing:
-                raise LayoutError(
-                    f"{path}: malformed sample submission: missing column(s) {', '.join(missing)}; "
-                    f"found {', '.join(columns) or 'no header'}; expected {','.join(SUBMISSION_COLUMNS)}"
-                )
+            check_header(list(reader.fieldnames or []))
             rows = []
             for lineno, rec in enumerate(reader, start=2):
-                vals = (rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or "")
-                if not all(v.strip() for v in vals):
-                    raise LayoutError(f"{path}: malformed sample submission: line {lineno} has an empty image_path, dataset or scene")
-                rows.append(tuple(v.strip() for v in vals))
+                values = [(rec.get(c) or "").strip() for c in columns]
+                if not all(values):
+                    raise LayoutError(f"{path}: malformed {what}: line {lineno} has an empty "
+                                      f"{', '.join(columns[:-1])} or {columns[-1]}")
+                rows.append(values)
     except UnicodeDecodeError:
-        raise LayoutError(f"{path}: malformed sample submission: not a UTF-8 text CSV") from None
+        raise LayoutError(f"{path}: malformed {what}: not a UTF-8 text CSV") from None
     except csv.Error as exc:
-        raise LayoutError(f"{path}: malformed sample submission: {exc}") from None
+        raise LayoutError(f"{path}: malformed {what}: {exc}") from None
     if not rows:
-        raise LayoutError(f"{path}: sample submission has a header but no rows")
+        raise LayoutError(f"{path}: {what} has a header but no rows")
+    return rows
+
+
+def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
+    """Read (image_path, dataset, scene) rows of an IMC2023/2024 sample_submission.csv, checking its columns."""
+
+    def check_header(columns: list[str]) -> None:
+        if "image_id" in columns and "image" in columns:
+            raise LayoutError(f"{path}: this is an IMC2025 sample submission (image_id, image columns), but the images "
+                              "are not in the IMC2025 layout (train/ or test/<dataset>/<images>)")
+        missing = [c for c in ("image_path", "dataset", "scene") if c not in columns]
+        if missing:
+            raise LayoutError(
+                f"{path}: malformed sample submission: missing column(s) {', '.join(missing)}; "
+                f"found {', '.join(columns) or 'no header'}; expected {','.join(SUBMISSION_COLUMNS)}"
+            )
+
+    rows = [tuple(r) for r in read_csv_rows(path, ("image_path", "dataset", "scene"), "sample submission", check_header)]
     first_line: dict[tuple[str, str, str], int] = {}
     repeats = []
     for lineno, row in enumerate(rows, start=2):
@@ -264,4 +282,4 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
         if s.image_dir.is_dir() and not s.rows:
             s.problems.append(f"{s.image_dir}: empty scene (no images)")
     ordered = [scenes[k] for k in sorted(scenes)]
-    return DataLayout(kind, root, split, ordered, rows, sample)
+    return DataLayout(kind, root, split, ordered, rows, sample, all_rows=list(rows))

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from pipeline.merging import merge_models
+from pipeline.merging import Models, merge_models, with_best
 
 logger = logging.getLogger(__name__)
 
@@ -59,9 +59,6 @@ def _global_options(conf: dict) -> pycolmap.GlobalPipelineOptions:
     )
 
 
-Models = dict[int, pycolmap.Reconstruction]
-
-
 def model_score(models: Models) -> tuple[int, float]:
     """How good a set of models is: (images registered in the best model, minus its mean reprojection error)."""
     k = best_model(models)
@@ -73,16 +70,18 @@ def model_score(models: Models) -> tuple[int, float]:
 def _attempts(conf: dict, database: Path, image_dir: Path, work: Path) -> Models:
     """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
     best: Models = {}
+    best_score = (0, 0.0)
     for k in range(int(conf["attempts"])):
         out = work / f"attempt-{k}"
         out.mkdir()
         models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
                                                    _incremental_options(conf, int(conf["seed"]) + k)))
-        if k == 0 or model_score(models) > model_score(best):
+        score = model_score(models)
+        if k == 0 or score > best_score:
             if k:
                 logger.info("mapping attempt %d (seed %d) is better: %s vs %s", k, int(conf["seed"]) + k,
-                            model_score(models), model_score(best))
-            best = models
+                            score, best_score)
+            best, best_score = models, score
     return best
 
 
@@ -109,16 +108,10 @@ def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, model
     g = best_model(grown)
     if g is None or grown[g].num_reg_images() <= models[k].num_reg_images():
         return models
-    merged = {n for n in _names(grown[g])}
-    before = models[k].num_reg_images()
-    kept = {i: m for i, m in models.items() if i != k and not _names(m) <= merged}
-    logger.info("relaxed pass: best model %d -> %d images (%d other model(s) merged into it)", before,
-                grown[g].num_reg_images(), len(models) - 1 - len(kept))
-    return {0: grown[g], **{i + 1: m for i, m in enumerate(kept.values())}}
-
-
-def _names(rec: pycolmap.Reconstruction) -> set[str]:
-    return {im.name for _, im in rec.images.items() if im.has_pose}
+    result = with_best(grown[g], [m for i, m in models.items() if i != k])
+    logger.info("relaxed pass: best model %d -> %d images (%d other model(s) merged into it)",
+                models[k].num_reg_images(), grown[g].num_reg_images(), len(models) - len(result))
+    return result
 
 
 def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:

@@ -9,7 +9,6 @@ the next run.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import OrderedDict
 from collections.abc import Callable
@@ -21,7 +20,7 @@ from tqdm import tqdm
 
 from pipeline.cache import stage_key
 from pipeline.images import ImageError, read_image
-from pipeline.io.matches_h5 import MatchesWriter, pair_identity
+from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
 from pipeline.matchers.base import FeatureMatcher, Matcher
 
@@ -66,7 +65,7 @@ def run(
     ``identities`` (image name -> content identity) marks each pair, so a pair is reused only for
     the same image contents.
     """
-    signature = json.dumps(matcher.signature(), sort_keys=True, default=str)
+    signature = signature_text(matcher.signature())
     writer = MatchesWriter(out, signature)
     counts = {"matched": 0, "failed": 0, "resumed": 0}
     cache = ImageCache(image_dir, matcher, cache_size)

@@ -51,6 +51,17 @@ def _registered(rec: pycolmap.Reconstruction) -> set[int]:
     return {iid for iid, im in rec.images.items() if im.has_pose}
 
 
+def registered_names(rec: pycolmap.Reconstruction) -> set[str]:
+    """Names of a model's registered images."""
+    return {im.name for im in rec.images.values() if im.has_pose}
+
+
+def with_best(best: pycolmap.Reconstruction, others: list[pycolmap.Reconstruction]) -> Models:
+    """Models numbered with ``best`` at 0, then ``others`` in order, less those with no image outside ``best``."""
+    names = registered_names(best)
+    return {0: best, **{i + 1: m for i, m in enumerate(m for m in others if not registered_names(m) <= names)}}
+
+
 def read_inlier_pairs(database: Path) -> list[tuple[int, int, np.ndarray]]:
     """(image_id1, image_id2, inlier matches (K, 2)) of every verified pair in a COLMAP database."""
     with pycolmap.Database.open(str(database)) as db:
@@ -214,6 +225,4 @@ def merge_models(
             kept.append(other)
         else:
             target = merged
-    names = {target.images[i].name for i in _registered(target)}
-    kept = [m for m in kept if not {m.images[i].name for i in _registered(m)} <= names]
-    return {0: target, **{i + 1: m for i, m in enumerate(kept)}}
+    return with_best(target, kept)

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import json
 import logging
 import os
 import tempfile
@@ -61,7 +60,7 @@ from tqdm import tqdm
 from pipeline.cache import stage_key
 from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
-from pipeline.io.matches_h5 import MatchesWriter, pair_identity
+from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
 from pipeline.match_pairs import ImageCache
 from pipeline.matchers.base import FeatureMatcher, Matcher
@@ -75,11 +74,6 @@ DEFAULT_OPTIONS: dict[str, Any] = {
     "ship_images": False, "chunk_pairs": 16, "inflight_per_worker": 4, "max_restarts": 3,
     "start_timeout_s": 600.0, "stall_timeout_s": 3600.0,
 }
-
-
-def signature_text(signature: dict) -> str:
-    """The matches file's ``signature`` attribute for a matcher signature (as :mod:`pipeline.match_pairs` writes it)."""
-    return json.dumps(signature, sort_keys=True, default=str)
 
 
 class PairWorker:
@@ -163,7 +157,6 @@ class _Pool:
 
     key: str
     matcher_config: dict
-    options: dict
     slots: list[_Slot]
     signature: str
 
@@ -258,7 +251,7 @@ def _pool(matcher_config: dict, conf: dict, expected: str | None) -> _Pool:
         raise
     logger.info("ray: %d matcher worker(s) up in %.1f s (%g CPU, %g GPU each)", len(actors), time.perf_counter() - t0,
                 float(conf["cpus_per_worker"]), float(conf["gpus_per_worker"]))
-    _SESSION.pool = _Pool(key, matcher_config, dict(conf), [_Slot(i, a) for i, a in enumerate(actors)], signature)
+    _SESSION.pool = _Pool(key, matcher_config, [_Slot(i, a) for i, a in enumerate(actors)], signature)
     return _SESSION.pool
 
 

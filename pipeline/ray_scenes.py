@@ -107,6 +107,5 @@ def run_scenes(scene_fn: SceneFunction, scenes: list[tuple[SceneInput, Path]], c
         except ray.exceptions.RayTaskError as exc:
             cause = exc.cause if isinstance(exc.cause, Exception) else exc
             logger.error("scene %s failed: %s", scene.key, cause)
-            result = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems),
-                                 error=f"{type(cause).__name__}: {cause}")
+            result = SceneResult.failed(scene.key, len(scene.names), scene.problems, cause)
         on_result(scene, result)

@@ -33,7 +33,6 @@ from pipeline.failures import Interrupted, fatal_io_error
 from pipeline.geometry import Pose
 from pipeline.images import ImageInfo, read_survey, survey_images, write_survey
 from pipeline.io.pairs_file import Pair, read_pairs
-from pipeline.io.verified_h5 import read_verified
 from pipeline.layout import DataLayout, SceneInput, detect_layout
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
@@ -129,11 +128,11 @@ def _working_scales(s: SceneRun) -> dict[str, float]:
 
 
 def _collect_verified(s: SceneRun, out: Path, result: SceneResult) -> None:
-    result.pairs_verified = len(read_verified(out))
+    result.pairs_verified = int(done_info(out)["verified"])  # what verification.run recorded
 
 
 def _compute_mapping(s: SceneRun, out: Path) -> dict:
-    if not read_verified(s.paths["verification"]):
+    if not done_info(s.paths["verification"])["verified"]:
         out.mkdir()
         return {"models": {}}
     models = mapping.run(s.config["mapping"], s.paths["database"], s.scene.image_dir, out)
@@ -148,7 +147,7 @@ def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
     one registers fewer images, or its mean reprojection error exceeds ``cameras.fallback_error_ratio``
     times the per-image one (cameras wrongly shared: e.g. two lenses of one image size without EXIF)."""
     alt_db, alt_out = s.work / "database-per-image.db", s.work / "sparse-per-image"
-    per_image = {n: i for i, n in enumerate(s.names)}
+    per_image = camera_groups(s.infos, "per_image")[0]
     database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs, alt_db)
     alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out)
     (n_grouped, neg_grouped), (n_alt, neg_alt) = mapping.model_score(models), mapping.model_score(alt)
@@ -320,7 +319,7 @@ def run(
     layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
     logger.info("found %s", layout.describe())
     if scenes and out.is_file() and layout.sample_submission is None:
-        layout.rows = detect_layout(data, split=split).rows  # the other scenes' rows of --out stay as they are
+        layout.rows = layout.all_rows  # the other scenes' rows of --out stay as they are
     matchers = start_run(config, work)
     poses: dict[tuple[str, str, str], Pose] = {} if fresh else read_previous_submission(out, layout.rows)
     if poses:
@@ -344,9 +343,7 @@ def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers:
     results = []
     for scene in layout.scenes:
         logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
-        scene_work = work / scene.dataset / scene.scene
-        if fresh and scene_work.is_dir():
-            shutil.rmtree(scene_work)
+        scene_work = _scene_work(work, scene, fresh)
         scene_config = plan(scene, config, time.perf_counter() - t0) if plan else config
         try:
             res = reconstruct_scene(scene, scene_work, scene_config, matchers, stop_after)
@@ -355,7 +352,7 @@ def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers:
                 raise  # a full or unwritable disk: the next scene would fail the same way
             logger.error("scene %s failed: %s", scene.key, exc)
             logger.debug("%s", traceback.format_exc())
-            res = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems), error=f"{type(exc).__name__}: {exc}")
+            res = SceneResult.failed(scene.key, len(scene.names), scene.problems, exc)
         _merge_poses(poses, scene, res)
         results.append(res)
         write_submission(out, layout.rows, poses)
@@ -363,6 +360,14 @@ def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers:
                     ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()),
                     f"; model {res.model_dir}" if res.model_dir else "")
     return results
+
+
+def _scene_work(work: Path, scene: SceneInput, fresh: bool) -> Path:
+    """The scene's work folder ``work/<dataset>/<scene>``, emptied first with ``fresh``."""
+    scene_work = work / scene.dataset / scene.scene
+    if fresh and scene_work.is_dir():
+        shutil.rmtree(scene_work)
+    return scene_work
 
 
 def _parallel_scenes(config: dict, layout: DataLayout, plan: Callable | None, stop_after: str | None) -> bool:
@@ -379,9 +384,7 @@ def _run_scenes_on_ray(layout: DataLayout, work: Path, config: dict, matchers: M
 
     jobs = []
     for scene in layout.scenes:
-        scene_work = work / scene.dataset / scene.scene
-        if fresh and scene_work.is_dir():
-            shutil.rmtree(scene_work)
+        scene_work = _scene_work(work, scene, fresh)
         logger.info("scene %s: %d image(s), matching", scene.key, len(scene.names))
         try:
             reconstruct_scene(scene, scene_work, config, matchers, stop_after="matches")

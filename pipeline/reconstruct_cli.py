@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from pipeline.config import ConfigError, load_config
+from pipeline.config import MATCHERS, ConfigError, load_config
 from pipeline.evaluate import evaluate
 from pipeline.failures import Interrupted, fatal_io_error
 from pipeline.imc2025.run import Imc2025Summary, report, run_imc2025
@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "scene, rendered on first use into WORK/synthetic-data")
     p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
-    p.add_argument("--matcher", choices=["topicfm", "sift"], help="matcher (overrides matcher.name)")
+    p.add_argument("--matcher", choices=MATCHERS, help="matcher (overrides matcher.name)")
     p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
     p.add_argument("--scenes", nargs="+", metavar="DATASET/SCENE", help="only these scenes")
     p.add_argument("--split", choices=["train", "test"], help="which split to use (default: test when a sample submission exists)")

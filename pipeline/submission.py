@@ -76,6 +76,6 @@ def read_previous_submission(path: str | Path, rows: list[Row]) -> dict[tuple[st
     for rec in earlier_records(path):
         key = wanted.get((rec.get("image_path") or "", rec.get("dataset") or "", rec.get("scene") or ""))
         pose = parse_pose(rec) if key is not None else None
-        if pose is not None and not (np.array_equal(pose[0], np.eye(3)) and not pose[1].any()):
+        if pose is not None and not all(np.array_equal(a, b) for a, b in zip(pose, FALLBACK_POSE)):
             poses[key] = pose
     return poses

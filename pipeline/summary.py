@@ -31,6 +31,11 @@ class SceneResult:
     kept_previous: int = 0  # registered rows kept from the earlier submission (scene not finished)
     poses: dict[str, Pose] = field(default_factory=dict, repr=False)
 
+    @classmethod
+    def failed(cls, key: str, images: int, problems: list[str], exc: BaseException) -> SceneResult:
+        """The result of a scene whose run raised ``exc``."""
+        return cls(key, images=images, problems=list(problems), error=f"{type(exc).__name__}: {exc}")
+
     def to_json(self) -> dict:
         """A JSON-serialisable summary (without the poses)."""
         d = asdict(self)

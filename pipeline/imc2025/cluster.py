@@ -13,8 +13,7 @@ from dataclasses import dataclass
 
 from pipeline.geometry import Pose
 from pipeline.io.pairs_file import Pair
-
-OUTLIERS = "outliers"
+from pipeline.metrics.imc2025 import OUTLIERS
 
 
 @dataclass

@@ -9,17 +9,17 @@ Without it every image found is a row, datasets and images sorted by name, ``ima
 
 from __future__ import annotations
 
-import csv
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.images import list_images
-from pipeline.layout import LayoutError, Row, SceneInput, imc2025_split
+from pipeline.layout import LayoutError, Row, SceneInput, imc2025_split, read_csv_rows
+from pipeline.metrics.imc2025 import SUBMISSION_COLUMNS
 
 logger = logging.getLogger(__name__)
 
-IMC2025_COLUMNS = ["image_id", "dataset", "scene", "image", "rotation_matrix", "translation_vector"]
+IMC2025_COLUMNS = SUBMISSION_COLUMNS
 REQUIRED_COLUMNS = ("image_id", "dataset", "image")
 FIRST_FEW = 3
 
@@ -81,29 +81,17 @@ def _first_few(names: list[str]) -> str:
 
 def read_imc2025_sample(path: Path) -> list[Imc2025Row]:
     """Rows of an IMC2025 ``sample_submission.csv``; a malformed file raises LayoutError naming the line."""
-    try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            reader = csv.DictReader(fh)
-            columns = reader.fieldnames or []
-            missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-            if missing:
-                kind = " (an IMC2023/2024 sample submission)" if "image_path" in columns else ""
-                raise LayoutError(f"{path}: malformed IMC2025 sample submission{kind}: missing column(s) "
-                                  f"{', '.join(missing)}; found {', '.join(columns) or 'no header'}; "
-                                  f"expected {','.join(IMC2025_COLUMNS)}")
-            rows = []
-            for lineno, rec in enumerate(reader, start=2):
-                values = [(rec.get(c) or "").strip() for c in REQUIRED_COLUMNS]
-                if not all(values):
-                    raise LayoutError(f"{path}: malformed IMC2025 sample submission: line {lineno} has an empty "
-                                      "image_id, dataset or image")
-                rows.append(Imc2025Row(*values))
-    except UnicodeDecodeError:
-        raise LayoutError(f"{path}: malformed IMC2025 sample submission: not a UTF-8 text CSV") from None
-    except csv.Error as exc:
-        raise LayoutError(f"{path}: malformed IMC2025 sample submission: {exc}") from None
-    if not rows:
-        raise LayoutError(f"{path}: IMC2025 sample submission has a header but no rows")
+
+    def check_header(columns: list[str]) -> None:
+        missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+        if missing:
+            kind = " (an IMC2023/2024 sample submission)" if "image_path" in columns else ""
+            raise LayoutError(f"{path}: malformed IMC2025 sample submission{kind}: missing column(s) "
+                              f"{', '.join(missing)}; found {', '.join(columns) or 'no header'}; "
+                              f"expected {','.join(IMC2025_COLUMNS)}")
+
+    rows = [Imc2025Row(*values) for values in
+            read_csv_rows(path, REQUIRED_COLUMNS, "IMC2025 sample submission", check_header, encoding="utf-8-sig")]
     seen: set[tuple[str, str]] = set()
     repeats = []
     for r in rows:

@@ -15,7 +15,7 @@ import numpy as np
 
 from pipeline.imc2025.cluster import OUTLIERS
 from pipeline.io.pairs_file import Pair
-from pipeline.io.verified_h5 import read_verified
+from pipeline.io.verified_h5 import read_inlier_counts
 from pipeline.visualize import finish_figure, pyplot
 
 if TYPE_CHECKING:
@@ -87,6 +87,6 @@ def draw_dataset_graph(dataset_work: str | Path, labels: Mapping[str, str], path
     verified = Path(dataset_work) / "all" / "verified.h5"
     if not verified.is_file():
         raise FileNotFoundError(f"{verified}: no verified pairs (run the dataset through verification first)")
-    edges = {p: len(inliers) for p, (_, inliers) in read_verified(verified).items()}
+    edges = read_inlier_counts(verified)
     draw_cluster_graph(edges, labels, path, title=f"{Path(dataset_work).name}: verified pairs by cluster")
     return Path(path)

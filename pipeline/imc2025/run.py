@@ -36,7 +36,7 @@ from pipeline.images import read_survey
 from pipeline.imc2025.cluster import OUTLIERS, Clustering, cluster_models, graph_components
 from pipeline.imc2025.layout import DatasetInput, Imc2025Layout, detect_imc2025
 from pipeline.imc2025.submission import Assigned, read_previous_imc2025, write_imc2025_submission
-from pipeline.io.verified_h5 import read_verified
+from pipeline.io.verified_h5 import read_inlier_counts
 from pipeline.mapping import load_models, poses_by_name
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.reconstruct import reconstruct_scene, start_run
@@ -105,6 +105,16 @@ class Imc2025Summary:
         return "\n".join(lines)
 
 
+def verified_components(whole_work: Path, conf: dict) -> tuple[list[list[str]], list[list[str]]]:
+    """Connected components of a dataset's verified graph (``whole_work``: its ``all`` work folder, run
+    up to verification), largest first, and those big enough to be mapped on their own."""
+    names = sorted(read_survey(whole_work / "images.json"))
+    edges = read_inlier_counts(whole_work / "verified.h5")
+    components = graph_components(names, edges, int(conf["mapping"]["min_num_matches"]))
+    smallest = max(int(conf["imc2025"]["min_cluster_size"]), int(conf["imc2025"]["min_model_size"]))
+    return components, [c for c in components if len(c) >= smallest]
+
+
 def dataset_config(config: dict) -> dict:
     """The config of an IMC2025 dataset: several models kept (at least ``imc2025.min_model_size`` images each),
     retrieval pairs not forced into one connected graph."""
@@ -149,12 +159,9 @@ def reconstruct_dataset(data: DatasetInput, work: Path, config: dict, matchers: 
     result.scenes.append(whole)
     models = _models(whole, whole_work)
     if split and "verification" in whole.status:
-        names = sorted(read_survey(whole_work / "images.json"))
-        edges = {p: len(inliers) for p, (_, inliers) in read_verified(whole_work / "verified.h5").items()}
-        components = graph_components(names, edges, int(conf["mapping"]["min_num_matches"]))
+        components, big = verified_components(whole_work, conf)
         result.components = len(components)
         smallest = max(int(conf["imc2025"]["min_cluster_size"]), int(conf["imc2025"]["min_model_size"]))
-        big = [c for c in components if len(c) >= smallest]
         logger.info("%s: %d connected component(s) of the verified graph, %d with at least %d images: %s",
                     data.dataset, len(components), len(big), smallest, ", ".join(str(len(c)) for c in big) or "none")
         for k, names in enumerate(big):

@@ -11,12 +11,9 @@ from pathlib import Path
 
 from pipeline.atomic import write_csv_atomic
 from pipeline.geometry import Pose
-from pipeline.imc2025.cluster import OUTLIERS
 from pipeline.imc2025.layout import IMC2025_COLUMNS, Imc2025Row
+from pipeline.metrics.imc2025 import NAN_ROTATION, NAN_TRANSLATION, OUTLIERS
 from pipeline.submission import earlier_records, format_array, parse_pose
-
-NAN_ROTATION = ";".join(["nan"] * 9)
-NAN_TRANSLATION = ";".join(["nan"] * 3)
 
 Assigned = dict[tuple[str, str], tuple[str, Pose | None]]
 """(dataset, image name) -> (scene label, pose or None)."""

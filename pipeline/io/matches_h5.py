@@ -10,6 +10,7 @@ matcher's settings; a file made with other settings is never extended.
 from __future__ import annotations
 
 import errno
+import json
 import logging
 import os
 import shutil
@@ -25,6 +26,11 @@ logger = logging.getLogger(__name__)
 MATCH_KEYS = ("keypoints0", "keypoints1", "confidence")
 SPACE_MARGIN = 1 << 20  # bytes kept free for HDF5's own metadata
 
+
+
+def signature_text(signature: dict) -> str:
+    """The matches file's ``signature`` attribute for a matcher signature (local and Ray runs write the same)."""
+    return json.dumps(signature, sort_keys=True, default=str)
 
 def pair_identity(identities: dict[str, str] | None, a: str, b: str) -> str | None:
     """The identity mark of one pair: its two images' content identities (None: not checked)."""

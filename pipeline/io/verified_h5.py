@@ -22,7 +22,7 @@ def write_verified(path: Path, verified: Verified, num_matches: dict[Pair, int])
     """Write ``verified.h5`` atomically."""
     with h5_atomic(path) as fh:
         for (a, b), (F, inliers) in verified.items():
-            g = fh.create_group(a).create_group(b) if a not in fh else fh[a].create_group(b)
+            g = fh.require_group(a).create_group(b)
             g.create_dataset("F", data=F)
             g.create_dataset("inliers", data=inliers.astype(np.uint32))
             g.attrs["num_matches"] = num_matches[(a, b)]
@@ -36,3 +36,9 @@ def read_verified(path: Path) -> Verified:
             for b in sorted(fh[a]):
                 out[(a, b)] = (fh[a][b]["F"][()], fh[a][b]["inliers"][()])
     return out
+
+
+def read_inlier_counts(path: Path) -> dict[Pair, int]:
+    """Inlier count of every verified pair: the weighted edges of the verified graph."""
+    with h5py.File(path, "r") as fh:
+        return {(a, b): len(fh[a][b]["inliers"]) for a in sorted(fh) for b in sorted(fh[a])}

@@ -108,7 +108,6 @@ class TopicFMMatcher:
         self.model = self._build_model().to(self.device).prepare_for_inference()
         self._weights_digest = file_sha1(self.conf["weights"]) if self.conf["weights"] is not None else None
         self.model.conf["match"]["thr"] = float(self.conf["match_threshold"])
-        self.fp16 = self.precision == "fp16"
 
     def _build_model(self) -> TopicFM:
         """Load the checkpoint, or build random published-width weights when explicitly allowed."""

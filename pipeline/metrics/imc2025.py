@@ -24,7 +24,10 @@ import numpy as np
 
 from pipeline.metrics.imc2024 import MIN_CAMERAS, mAA_on_cameras, register_by_horn
 
-OUTLIERS = "outliers"
+OUTLIERS = "outliers"  # the scene label of images that belong to no scene
+NAN_ROTATION = ";".join(["nan"] * 9)  # the pose cells of an image given no pose
+NAN_TRANSLATION = ";".join(["nan"] * 3)
+SUBMISSION_COLUMNS = ["image_id", "dataset", "scene", "image", "rotation_matrix", "translation_vector"]
 """The scene / cluster label of images that belong to no scene."""
 SKIP_TOP_THRESHOLDS = 2
 """The official metric ignores the two smallest thresholds."""

@@ -20,17 +20,16 @@ logger = logging.getLogger(__name__)
 SEED = 0
 
 
-def prematch_inliers(image_dir: Path, names: list[str], conf: dict, candidates: list[Pair] | None = None) -> dict[Pair, int]:
-    """Verified inlier count of every candidate pair (default: all pairs of ``names``); ``conf``: ``pairs.prematch``."""
+def prematch_inliers(image_dir: Path, names: list[str], conf: dict) -> dict[Pair, int]:
+    """Verified inlier count of every pair of ``names``; ``conf``: ``pairs.prematch``."""
     sift = SiftMatcher(max_size=int(conf["max_size"]), max_keypoints=int(conf["max_keypoints"]))
     features, scales = {}, {}
     for name in sorted(names):
         image = read_image(Path(image_dir) / name)
         features[name] = sift.extract(image)
         scales[name] = max(1.0, max(image.shape[:2]) / float(conf["max_size"]))
-    pairs = candidates if candidates is not None else list(itertools.combinations(sorted(names), 2))
     inliers = {}
-    for a, b in pairs:
+    for a, b in itertools.combinations(sorted(names), 2):
         m = sift.match_features(features[a], features[b])
         threshold = float(conf["threshold_px"]) * max(scales[a], scales[b])
         F, mask = estimate_fundamental(m["keypoints0"], m["keypoints1"], threshold, 0.999, int(conf["max_iters"]), SEED)

@@ -31,6 +31,11 @@ def fmt_float(value: float) -> str:
     return text.removesuffix(".0")
 
 
+def cells(values: np.ndarray) -> str:
+    """A matrix or vector as one CSV cell: its values in row-major order, ``;``-separated."""
+    return ";".join(fmt_float(x) for x in np.asarray(values).ravel())
+
+
 def fmt_g(value: float) -> str:
     """Six significant digits, the style of the IMC2023 thresholds file."""
     return f"{value:.6g}"
@@ -75,10 +80,10 @@ def remove_stale_images(folder: Path, names: list[str]) -> None:
         logger.info("removed stale image %s", folder / stale)
 
 
-def check_options(n_images: int, size: tuple[int, int], texture: str, minimum: int = 2) -> None:
+def check_options(n_images: int, size: tuple[int, int], texture: str) -> None:
     """Raise ValueError for a view count, image size or texture style make_scene cannot render."""
-    if n_images < minimum:
-        raise ValueError(f"need at least {minimum} images, got {n_images}")
+    if n_images < 2:
+        raise ValueError(f"need at least 2 images, got {n_images}")
     width, height = size
     if width < 16 or height < 16:
         raise ValueError(f"image size {size} is too small")
@@ -189,12 +194,11 @@ def _write_csvs(scene: SynthScene) -> None:
     """Write (merge) train_labels.csv, train_thresholds.csv and calibration.csv for this scene."""
     rel = scene.labels_image_path
     labels = [
-        [scene.dataset, scene.scene, rel[n], ";".join(fmt_float(x) for x in scene.R[n].ravel()),
-         ";".join(fmt_float(x) for x in scene.t[n])]
+        [scene.dataset, scene.scene, rel[n], cells(scene.R[n]), cells(scene.t[n])]
         for n in scene.names
     ]
     calibration = [
-        [scene.dataset, scene.scene, rel[n], ";".join(fmt_float(x) for x in scene.K[n].ravel()),
+        [scene.dataset, scene.scene, rel[n], cells(scene.K[n]),
          str(scene.image_size(n)[0]), str(scene.image_size(n)[1])]
         for n in scene.names
     ]

@@ -57,8 +57,24 @@ class View:
     rotation_deg: int = 0
 
 
+class TrainLabels:
+    """The label files of a synthetic root (``root/train/train_labels.csv``, ``train_thresholds.csv``)."""
+
+    root: Path
+
+    @property
+    def labels_csv(self) -> Path:
+        """``root/train/train_labels.csv``."""
+        return self.root / "train" / "train_labels.csv"
+
+    @property
+    def thresholds_csv(self) -> Path:
+        """``root/train/train_thresholds.csv``."""
+        return self.root / "train" / "train_thresholds.csv"
+
+
 @dataclass
-class SynthScene:
+class SynthScene(TrainLabels):
     """A rendered synthetic scene: where its files are and its exact ground truth.
 
     ``names`` are image file names (``0000.png``); ``K``, ``R``, ``t`` and ``image_paths`` are keyed
@@ -123,16 +139,6 @@ class SynthScene:
         if self.image_folder is not None:
             return {name: name for name in self.names}
         return {name: f"{self.dataset}/{self.scene}/images/{name}" for name in self.names}
-
-    @property
-    def labels_csv(self) -> Path:
-        """``root/train/train_labels.csv``."""
-        return self.root / "train" / "train_labels.csv"
-
-    @property
-    def thresholds_csv(self) -> Path:
-        """``root/train/train_thresholds.csv``."""
-        return self.root / "train" / "train_thresholds.csv"
 
     @property
     def calibration_csv(self) -> Path:

@@ -22,29 +22,27 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.metrics.imc2025 import NAN_ROTATION, NAN_TRANSLATION, OUTLIERS, SUBMISSION_COLUMNS
 from pipeline.synth.files import (
+    cells,
     centre_thresholds,
     check_options,
-    fmt_float,
     merge_csv,
     remove_stale_images,
     write_png,
 )
-from pipeline.synth.geometry import SynthScene, design_scene
+from pipeline.synth.geometry import SynthScene, TrainLabels, design_scene
 from pipeline.synth.render import render_views
 
 logger = logging.getLogger(__name__)
 
 IMC2025_LABEL_COLUMNS = ["dataset", "scene", "image", "rotation_matrix", "translation_vector"]
 IMC2025_THRESHOLD_COLUMNS = ["dataset", "scene", "thresholds"]
-SAMPLE_SUBMISSION_COLUMNS = ["image_id", "dataset", "scene", "image", "rotation_matrix", "translation_vector"]
-OUTLIERS = "outliers"
-NAN_ROTATION = ";".join(["nan"] * 9)
-NAN_TRANSLATION = ";".join(["nan"] * 3)
+SAMPLE_SUBMISSION_COLUMNS = SUBMISSION_COLUMNS
 
 
 @dataclass
-class SynthDataset:
+class SynthDataset(TrainLabels):
     """An IMC2025-style synthetic dataset: its folder, the ground truth of each scene and the distractors."""
 
     root: Path
@@ -63,16 +61,6 @@ class SynthDataset:
         out = {name: scene for scene, gt in self.scenes.items() for name in gt.names}
         out.update((name, OUTLIERS) for name in self.outliers)
         return out
-
-    @property
-    def labels_csv(self) -> Path:
-        """``root/train/train_labels.csv``."""
-        return self.root / "train" / "train_labels.csv"
-
-    @property
-    def thresholds_csv(self) -> Path:
-        """``root/train/train_thresholds.csv``."""
-        return self.root / "train" / "train_thresholds.csv"
 
     @property
     def sample_submission_csv(self) -> Path:
@@ -138,8 +126,7 @@ def make_imc2025(
     remove_stale_images(image_dir, names)
 
     labels = [
-        [dataset, scene, name, ";".join(fmt_float(x) for x in gt.R[name].ravel()),
-         ";".join(fmt_float(x) for x in gt.t[name])]
+        [dataset, scene, name, cells(gt.R[name]), cells(gt.t[name])]
         for scene, gt in scenes.items()
         for name in gt.names
     ]
@@ -149,7 +136,7 @@ def make_imc2025(
     merge_csv(result.labels_csv, IMC2025_LABEL_COLUMNS, labels, dataset)
     merge_csv(result.thresholds_csv, IMC2025_THRESHOLD_COLUMNS, thresholds, dataset)
     if sample_submission:
-        identity, zero = ";".join(fmt_float(x) for x in np.eye(3).ravel()), ";".join(["0"] * 3)
+        identity, zero = cells(np.eye(3)), ";".join(["0"] * 3)
         rows = [[f"{dataset}_{name}", dataset, "cluster0", name, identity, zero] for name in sorted(names)]
         merge_csv(result.sample_submission_csv, SAMPLE_SUBMISSION_COLUMNS, rows, dataset)
     logger.info("synth: wrote %d scenes x %d views + %d distractors (%dx%d) to %s; labels %s, thresholds %s%s",

@@ -126,8 +126,6 @@ class ConvBlock(nn.Module):
         pad = self.conv.padding if padding is None else (padding, padding)
         if self.fused:
             return conv_gelu(x, self.fused_weight, self.fused_bias, self.conv.stride, pad)
-        if padding is None:
-            return self.act(self.norm(self.conv(x)))
         return self.act(self.norm(F.conv2d(x, self.conv.weight, None, self.conv.stride, pad)))
 
 
@@ -202,9 +200,9 @@ class FPN(nn.Module):
                 module.fuse()
         return self
 
-    def set_channels_last(self, enabled: bool = True) -> FPN:
+    def set_channels_last(self) -> FPN:
         """Run in channels_last (NHWC) memory: weights converted now, inputs at each call; returns self."""
-        self.memory_format = torch.channels_last if enabled else torch.contiguous_format
+        self.memory_format = torch.channels_last
         return self.to(memory_format=self.memory_format)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

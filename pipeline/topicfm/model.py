@@ -77,17 +77,15 @@ class TopicFM(nn.Module):
         self.fine_net = FineNetwork(f["d_model"], f["window"] ** 2, f["n_mlp_mixer_blocks"])
         self.sparse_fine_max_share = 0.7
 
-    def prepare_for_inference(self, fuse: bool = True, channels_last: bool = True) -> TopicFM:
+    def prepare_for_inference(self) -> TopicFM:
         """Eval mode, BatchNorm folded into the convolutions, channels_last backbone; returns self.
 
         Call after loading the weights (the state dict and its strict loading are unchanged; loading
         new weights drops the folded ones). fp32 outputs equal the unprepared model's to rounding.
         """
         self.eval()
-        if channels_last:
-            self.backbone.set_channels_last()
-        if fuse:
-            self.backbone.fuse()
+        self.backbone.set_channels_last()
+        self.backbone.fuse()
         return self
 
     def forward(
