@@ -2,13 +2,16 @@
 
 Scenes: every scene of the shared dev folder (real) and harder synthetic scenes the project renders
 itself (``--synthetic``: low texture, views rotated 90/180/270 degrees, two cameras of different focal
-length, a 48-view ring, a wide-baseline arc, an arc with a 180 degree gap between its halves). Each
+length, a 48-view ring, a wide-baseline arc, an arc with a 180 degree gap between its halves, the
+principal point 3% / 2% off the centre with a wide and with a 2.5x narrower field of view). Each
 scene has one work folder shared by every variant, so matching runs once per scene and the variants
 differ only in the stages after it (verification, database, mapping); the time column is the scene's total for that variant (cached
 stages count as ~0 s, so matching time appears only in the first variant).
 
 Variants (``VARIANTS``): ``base`` (the first defaults: per-image cameras, one mapping attempt, no
-model merging, no relaxed pass, threshold in original pixels) and each switch on its own, then ``all`` (every switch).
+model merging, no relaxed pass, threshold in original pixels, principal points at the centre) and each
+switch on its own (principal-point refinement on top of camera grouping, the only cameras it acts on),
+then ``all`` (every switch).
 Leave-one-scene-out: for each real scene, the variant with the best mean over the *other* real scenes
 (IMC2023 + IMC2024 averaged) is chosen and its score on the held-out scene reported.
 
@@ -41,10 +44,13 @@ logger = logging.getLogger("bench_ablation")
 DEFAULT_TRAIN = REPO.parent / "shared" / "data" / "imc" / "train"
 BASE = ["cameras.mode=per_image", "cameras.fallback_per_image=false", "mapping.attempts=1",
         "mapping.relaxed_pass=false", "mapping.final_ba=false", "verification.scale_threshold=false",
-        "mapping.merge_models=false"]
+        "mapping.merge_models=false", "mapping.principal_point.refine=false"]
 SWITCHES = {
     "cameras_auto": ["cameras.mode=auto"],
     "cameras_auto_fallback": ["cameras.mode=auto", "cameras.fallback_per_image=true"],
+    # principal-point refinement acts on shared cameras only, so it is measured on top of the line above
+    "cameras_auto_fallback_pp": ["cameras.mode=auto", "cameras.fallback_per_image=true",
+                                 "mapping.principal_point.refine=true"],
     "attempts3": ["mapping.attempts=3"],
     "merge_models": ["mapping.merge_models=true"],
     "relaxed_pass": ["mapping.relaxed_pass=true"],
@@ -60,6 +66,8 @@ SYNTHETIC = {
     "ring48": {"n_images": 48},
     "wide-baseline": {"n_images": 10, "wide_baseline": True},
     "arc-gap": {"n_images": 12, "gap_deg": 180.0},
+    "off-centre": {"n_images": 12, "principal_offset": (0.03, -0.02)},
+    "off-centre-narrow": {"n_images": 12, "principal_offset": (0.03, -0.02), "focal_scale": 2.5},
 }
 
 

@@ -58,7 +58,9 @@ matcher:
     root_sift: true         # RootSIFT descriptors (L1-normalise, sqrt)
     ratio: 0.85             # Lowe ratio test threshold
     mutual: true            # keep only mutual nearest neighbours
-    contrast_threshold: 0.02
+    contrast_threshold: 0.0025  # OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
+                                # so where an image has that many above 0.02 (COLMAP's default peak threshold)
+                                # nothing changes; low-texture images get weaker ones instead of none
 
 merge:
   # Detector-free (TopicFM) per-pair matches are merged into one keypoint set per image so tracks
@@ -97,7 +99,7 @@ mapping:
   min_num_matches: 15
   init_min_num_inliers: 50  # mapper's minimum inliers for the initial pair
   abs_pose_min_num_inliers: 20
-  ba_refine_principal_point: false
+  ba_refine_principal_point: false  # the mapper refines principal points throughout (COLMAP option; principal_point below is then skipped)
   attempts: 1               # incremental mappings with seeds seed, seed+1, ...: the best (most registered) is kept
   merge_models: false       # align other models to the best one (shared images / verified matches), merge, re-triangulate, BA
   merge:
@@ -112,6 +114,12 @@ mapping:
     abs_pose_max_error: 16.0
     max_reg_trials: 6
   final_ba: false           # one more global bundle adjustment of the best model
+  principal_point:          # last, per model: refine the principal point of each shared camera where the model
+                            # determines it (pipeline/principal_point.py); other cameras keep the image centre
+    refine: true            # false: every principal point stays at the centre (COLMAP's default)
+    max_sigma: 0.005        # refined only if its BA-covariance 1-sigma (1 px keypoint noise, worst direction) is
+                            # at most this share of the longest side (dev: Strecha 0.09%, templeSparseRing 2.75%)
+    min_images: 3           # cameras shared by fewer registered images keep the centre
 
 imc2025:
   # IMC2025 flat folders (DIR/{train,test}/<dataset>/*, scenes and outlier images mixed): each dataset is

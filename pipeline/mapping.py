@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
+from pipeline import principal_point
 from pipeline.merging import Models, merge_models, with_best
 
 logger = logging.getLogger(__name__)
@@ -146,6 +147,11 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
     if conf["final_ba"] and models:
         best = models[best_model(models)]
         pycolmap.bundle_adjustment(best, _ba_options(conf))
+    pp = conf["principal_point"]
+    if pp["refine"] and not conf["ba_refine_principal_point"]:
+        for k in list(models):
+            models[k], _ = principal_point.refine(models[k], _ba_options(conf), float(pp["max_sigma"]),
+                                                  int(pp["min_images"]))
     models = _ordered(models)
     shutil.rmtree(scratch)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.

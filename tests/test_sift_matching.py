@@ -233,3 +233,40 @@ def test_deterministic_and_thread_independent(sift_pair) -> None:
         for key in ("keypoints0", "keypoints1", "confidence"):
             np.testing.assert_array_equal(one[0][key], other[key])
     assert_same_matches(two_threads, reference(d0, d1))
+
+
+def test_a_low_contrast_threshold_only_fills_an_unfilled_budget() -> None:
+    # The detector keeps the strongest max_keypoints responses: where the image has that many above the
+    # old threshold (0.02) a lower one gives the same keypoints; where it has fewer, it adds weaker ones.
+    rng = np.random.default_rng(0)
+    textured = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    textured = cv2.normalize(textured, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    faint = (128 + (textured.astype(np.int16) - 128) // 20).astype(np.uint8)  # the same texture, 20x fainter
+    default = SiftMatcher(max_keypoints=500)
+    old = SiftMatcher(max_keypoints=500, contrast_threshold=0.02)
+    assert default.conf["contrast_threshold"] < 0.02
+    full_new, full_old = default.extract(textured), old.extract(textured)
+    # the same set of keypoints (the detector may list them in another order)
+    assert len(full_old.keypoints) >= 300
+    assert np.array_equal(np.unique(full_new.keypoints, axis=0), np.unique(full_old.keypoints, axis=0))
+    weak_new, weak_old = default.extract(faint), old.extract(faint)
+    assert len(weak_old.keypoints) < 100 < len(weak_new.keypoints), (len(weak_old.keypoints), len(weak_new.keypoints))
+
+
+@pytest.mark.slow
+def test_low_texture_scene_registers_with_the_default_threshold(tmp_path: Path) -> None:
+    from pipeline.config import load_config
+    from pipeline.evaluate import evaluate
+    from pipeline.reconstruct import run
+    from pipeline.synth import make_scene
+
+    make_scene(tmp_path / "data", n_images=12, seed=1, texture="low")  # nearly textureless surfaces
+    labels, thresholds = tmp_path / "data/train/train_labels.csv", tmp_path / "data/train/train_thresholds.csv"
+    registered, scores = {}, {}
+    for name, extra in (("old", ["matcher.sift.contrast_threshold=0.02"]), ("default", [])):
+        out = tmp_path / f"{name}.csv"
+        summary = run(tmp_path / "data", out, load_config(None, ["matcher.name=sift", *extra]), tmp_path / name)
+        registered[name] = summary.scenes[0].registered
+        scores[name] = evaluate(labels, thresholds, out, metric="imc2023")["mean"]
+    assert registered["old"] <= 2 and registered["default"] == 12, registered
+    assert scores["default"] >= 0.95 > 0.1 > scores["old"], scores

@@ -397,6 +397,24 @@ def test_gap_between_the_two_halves_of_the_arc(tmp_path: Path) -> None:
         synth.geometry.design_scene((0,), 48, (96, 64), gap_deg=20.0)  # a full ring has no halves
 
 
+def test_off_centre_principal_point_and_narrow_field_from_the_command_line(tmp_path: Path) -> None:
+    assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "4", "--size", "96x64",
+                          "--principal-offset", "0.05,-0.1", "--focal-scale", "2"]) == 0
+    scene = synth.load_scene(tmp_path)
+    _, plain = synth.geometry.design_scene((0,), 4, (96, 64))
+    for name, view in zip(scene.names, plain):
+        K = scene.K[name]
+        assert K[0, 2] == pytest.approx(47.5 + 4.8) and K[1, 2] == pytest.approx(31.5 - 6.4)
+        assert K[0, 0] == pytest.approx(2 * view.K[0, 0]) and K[1, 1] == pytest.approx(2 * view.K[1, 1])
+        assert np.array_equal(scene.R[name], view.R)  # same poses: only the intrinsics change
+    with pytest.raises(ValueError, match="principal_offset"):
+        synth.geometry.design_scene((0,), 4, (96, 64), principal_offset=(0.5, 0.0))
+    with pytest.raises(ValueError, match="focal_scale"):
+        synth.geometry.design_scene((0,), 4, (96, 64), focal_scale=0.0)
+    with pytest.raises(SystemExit):
+        pipeline_main(["synth", "--out", str(tmp_path / "x"), "--imc2025", "--principal-offset", "0.1,0"])
+
+
 def test_many_views_cover_a_full_ring() -> None:
     _, views = synth.geometry.design_scene((0,), 48, (640, 480))
     steps = _azimuth_steps([-v.R.T @ v.t for v in views])

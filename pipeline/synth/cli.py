@@ -19,6 +19,15 @@ def _parse_size(text: str) -> tuple[int, int]:
     return width, height
 
 
+def _parse_offset(text: str) -> tuple[float, float]:
+    """Parse --principal-offset 'DX,DY' (shares of the width and height)."""
+    try:
+        dx, dy = (float(x) for x in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected DX,DY such as 0.03,-0.02, got {text!r}") from exc
+    return dx, dy
+
+
 def _parse_rotations(text: str) -> float | list[int] | dict[int, int]:
     """Parse --rotate-views: a fraction ('0.25'), view indices ('1,4') or index:degrees ('1:90,4:180')."""
     try:
@@ -58,6 +67,10 @@ def cli(argv: list[str]) -> int:
                       help="arc step 25 degrees (or DEG) instead of 10")
     hard.add_argument("--gap", type=float, default=0.0, metavar="DEG",
                       help="DEG more degrees between the two halves of the arc: a weak link (not with --imc2025)")
+    hard.add_argument("--principal-offset", type=_parse_offset, default=(0.0, 0.0), metavar="DX,DY",
+                      help="principal point off the centre by DX x width, DY x height (not with --imc2025)")
+    hard.add_argument("--focal-scale", type=float, default=1.0, metavar="S",
+                      help="focal length times S (above 1: narrower field of view; not with --imc2025)")
     imc = parser.add_argument_group("IMC2025 dataset")
     imc.add_argument("--imc2025", action="store_true", help="write a flat IMC2025 dataset (train/<dataset>/*.png)")
     imc.add_argument("--scenes", type=int, default=3, help="scenes mixed in the dataset (default 3)")
@@ -66,8 +79,8 @@ def cli(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     options = {"texture": args.texture, "rotate_views": args.rotate_views, "cameras": args.cameras,
                "wide_baseline": args.wide_baseline}
-    if args.imc2025 and args.gap:
-        parser.error("--gap is for one scene, not with --imc2025")
+    if args.imc2025 and (args.gap or args.principal_offset != (0.0, 0.0) or args.focal_scale != 1.0):
+        parser.error("--gap, --principal-offset and --focal-scale are for one scene, not with --imc2025")
     if not 0.0 <= args.gap < 360.0:  # also rejects nan
         parser.error(f"--gap must be in [0, 360) degrees, got {args.gap}")
     if args.imc2025:
@@ -78,5 +91,6 @@ def cli(argv: list[str]) -> int:
     else:
         make_scene(args.out, n_images=12 if args.images is None else args.images, seed=args.seed,
                    size=(640, 480) if args.size is None else args.size, dataset=args.dataset, scene=args.scene,
-                   gap_deg=args.gap, **options)
+                   gap_deg=args.gap, principal_offset=args.principal_offset, focal_scale=args.focal_scale,
+                   **options)
     return 0

@@ -162,6 +162,8 @@ def make_scene(
     cameras: int = 1,
     wide_baseline: bool | float = False,
     gap_deg: float = 0.0,
+    principal_offset: tuple[float, float] = (0.0, 0.0),
+    focal_scale: float = 1.0,
 ) -> SynthScene:
     """Render the synthetic scene into ``out_dir`` in IMC2023 layout and return its ground truth.
 
@@ -170,12 +172,15 @@ def make_scene(
     of the views, a list of indices or a mapping index -> degrees; image and pose rotate together);
     ``cameras`` intrinsics groups (view i in group i % cameras, focal 1x down to 0.7x);
     ``wide_baseline`` arc step 25 degrees (or the number of degrees given) instead of 10;
-    ``gap_deg`` that many more degrees between the two halves of the arc (a weak link).
+    ``gap_deg`` that many more degrees between the two halves of the arc (a weak link);
+    ``principal_offset`` (dx, dy) principal point off the centre by dx * width, dy * height pixels;
+    ``focal_scale`` focal length times this (above 1: narrower field of view).
     """
     check_options(n_images, size, texture)
     key = (seed,)
     planes, views = design_scene(key, n_images, size, rotate_views=rotate_views, cameras=cameras,
-                                 wide_baseline=wide_baseline, gap_deg=gap_deg)
+                                 wide_baseline=wide_baseline, gap_deg=gap_deg, principal_offset=principal_offset,
+                                 focal_scale=focal_scale)
     names = [f"{i:04d}.png" for i in range(n_images)]
     result = SynthScene.from_views(Path(out_dir), dataset, scene, (size[0], size[1]), seed, names, planes, views)
     result.image_dir.mkdir(parents=True, exist_ok=True)

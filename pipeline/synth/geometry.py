@@ -247,15 +247,23 @@ def look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> tuple[np.nda
 
 def build_cameras(
     rng: np.random.Generator, n_images: int, size: tuple[int, int], arc_step_deg: float = ARC_STEP_DEG,
-    gap_deg: float = 0.0,
+    gap_deg: float = 0.0, principal_offset: tuple[float, float] = (0.0, 0.0), focal_scale: float = 1.0,
 ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Shared intrinsics K and per-image (R, t) along the arc or ring described in the module docstring.
 
     ``gap_deg``: extra azimuth between the first and the second half of an arc (a weak link).
+    ``principal_offset``: principal point moved from the centre by (dx * width, dy * height) pixels;
+    ``focal_scale``: focal length multiplied by this (above 1: a narrower field of view).
     """
     width, height = size
-    focal = float(rng.uniform(1.05, 1.25)) * max(width, height)
-    K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    if not focal_scale > 0.0:
+        raise ValueError(f"focal_scale must be positive, got {focal_scale}")
+    dx, dy = (float(v) for v in principal_offset)
+    if not (abs(dx) <= 0.25 and abs(dy) <= 0.25):  # also rejects nan
+        raise ValueError(f"principal_offset: shares of the image size within +-0.25, got {principal_offset}")
+    focal = float(rng.uniform(1.05, 1.25)) * max(width, height) * float(focal_scale)
+    K = np.array([[focal, 0.0, (width - 1) / 2 + dx * width], [0.0, focal, (height - 1) / 2 + dy * height],
+                  [0.0, 0.0, 1.0]])
     full_ring = n_images * arc_step_deg >= 360.0
     if gap_deg != 0.0 and not (gap_deg > 0 and not full_ring and n_images * arc_step_deg + gap_deg < 360.0):
         raise ValueError(f"gap_deg={gap_deg}: a gap needs an arc shorter than the full ring "
@@ -365,6 +373,8 @@ def design_scene(
     wide_baseline: bool | float = False,
     texel_scale: float = 1.0,
     gap_deg: float = 0.0,
+    principal_offset: tuple[float, float] = (0.0, 0.0),
+    focal_scale: float = 1.0,
 ) -> tuple[list[Plane], list[View]]:
     """Planes and views of one scene, drawn from the rng streams ``[*key, 0]`` (layout) and ``[*key, 3]`` (rotations).
 
@@ -372,7 +382,7 @@ def design_scene(
     """
     rng = np.random.default_rng([*key, 0])
     planes = build_planes(rng, texel_scale)
-    K, poses = build_cameras(rng, n_images, size, arc_step(wide_baseline), gap_deg)
+    K, poses = build_cameras(rng, n_images, size, arc_step(wide_baseline), gap_deg, principal_offset, focal_scale)
     factors = focal_factors(cameras)
     rotations = choose_rotations(rotate_views, n_images, np.random.default_rng([*key, 3]))
     views = []

@@ -1,0 +1,117 @@
+"""Principal-point refinement after mapping, for shared cameras whose model determines it.
+
+COLMAP keeps every principal point at the image centre (refining it is ill-posed in general: a shift
+of the principal point and a small rotation of every camera explain nearly the same image motion). Real
+lenses sit off centre by up to a few percent of the image, and that offset turns into a common rotation
+error of the camera frames: every relative translation direction is off by about offset / focal. With
+wide-angle images shared by many registered views and thousands of tracks, the bundle adjustment does
+tell the two apart. So this step refines the principal point of each camera shared by at least
+``min_images`` registered images, asks the bundle adjustment's covariance how well it is determined
+(1-sigma under 1 px keypoint noise, worst direction), and keeps the refinement only where that is at
+most ``max_sigma`` of the camera's longest side and the shift stays inside ``MAX_SHIFT`` of it; other
+cameras keep the centre.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+logger = logging.getLogger(__name__)
+
+MAX_SHIFT = 0.1  # a principal point more than 10% of the longest side from the centre is not believed
+COVARIANCE_DAMPING = 1e-6  # Hessian damping of the covariance solve (tolerates poorly conditioned points)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What the check said about one camera: its sigma and shift as shares of the longest side."""
+
+    camera_id: int
+    images: int
+    sigma: float  # nan when the covariance could not be computed
+    shift: float
+    refined: bool
+
+
+def _adjust(rec: pycolmap.Reconstruction, refine: set[int], options: pycolmap.BundleAdjustmentOptions
+            ) -> pycolmap.CeresBundleAdjuster | None:
+    """Global BA of ``rec`` in place, principal points free for the cameras in ``refine`` (the intrinsics
+    of the other cameras held constant); the adjuster, or None when the solution is not usable."""
+    opts = options.__copy__()
+    opts.refine_principal_point = True
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    for camera_id in rec.cameras:
+        if camera_id not in refine:
+            config.set_constant_cam_intrinsics(camera_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+    summary = adjuster.solve()
+    return adjuster if summary.is_solution_usable() else None
+
+
+def _sigma(covariance: pycolmap.BACovariance | None, camera: pycolmap.Camera) -> float:
+    """Worst-direction 1-sigma of the principal point in pixels (nan when not available)."""
+    if covariance is None:
+        return float("nan")
+    params = camera.params
+    cov = covariance.get_other_params_cov(params)
+    if cov is None or cov.shape != (len(params), len(params)):
+        return float("nan")
+    idx = list(camera.principal_point_idxs())
+    block = cov[np.ix_(idx, idx)]
+    return float(np.sqrt(max(np.linalg.eigvalsh(block).max(), 0.0)))
+
+
+def refine(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions, max_sigma: float,
+           min_images: int) -> tuple[pycolmap.Reconstruction, list[Decision]]:
+    """The model with the principal points refined where determined (``rec`` itself when none is), and the
+    decision for each camera shared by at least ``min_images`` registered images."""
+    counts = Counter(rec.images[i].camera_id for i in rec.reg_image_ids())
+    candidates = sorted(c for c, n in counts.items() if n >= min_images)
+    if not candidates:
+        return rec, []
+    trial = pycolmap.Reconstruction(rec)
+    covariance = None
+    try:
+        adjuster = _adjust(trial, set(candidates), options)
+        if adjuster is not None:
+            cov_options = pycolmap.BACovarianceOptions()
+            cov_options.damping = COVARIANCE_DAMPING
+            covariance = pycolmap.estimate_ba_covariance(cov_options, trial, adjuster)
+    except (RuntimeError, ValueError) as exc:  # a COLMAP failure keeps the centre, never the run
+        logger.warning("principal-point refinement failed (%s): principal points kept at the centre", exc)
+        return rec, [Decision(c, counts[c], float("nan"), 0.0, False) for c in candidates]
+    decisions = []
+    for camera_id in candidates:
+        before, after = rec.cameras[camera_id], trial.cameras[camera_id]
+        size = float(max(before.width, before.height))
+        sigma = _sigma(covariance, after) / size
+        shift = float(np.hypot(after.principal_point_x - before.principal_point_x,
+                               after.principal_point_y - before.principal_point_y)) / size
+        ok = bool(np.isfinite(sigma) and sigma <= max_sigma and shift <= MAX_SHIFT)
+        decisions.append(Decision(camera_id, counts[camera_id], sigma, shift, ok))
+        logger.info("camera %d (%d images, %dx%d): principal point %s (%.1f, %.1f), estimate (%.1f, %.1f) "
+                    "with 1-sigma %.2f%% of %d px (allowed %.2f%%), shift %.2f%%", camera_id, counts[camera_id],
+                    before.width, before.height, "refined from" if ok else "kept at",
+                    before.principal_point_x, before.principal_point_y, after.principal_point_x,
+                    after.principal_point_y, 100 * sigma, size, 100 * max_sigma, 100 * shift)
+    accepted = {d.camera_id for d in decisions if d.refined}
+    if not accepted:
+        return rec, decisions
+    if accepted != set(candidates):
+        trial = pycolmap.Reconstruction(rec)
+        try:
+            usable = _adjust(trial, accepted, options) is not None
+        except (RuntimeError, ValueError) as exc:
+            logger.warning("principal-point refinement failed (%s): principal points kept at the centre", exc)
+            usable = False
+        if not usable:
+            return rec, [Decision(d.camera_id, d.images, d.sigma, d.shift, False) for d in decisions]
+    return trial, decisions
