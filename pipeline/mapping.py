@@ -149,9 +149,9 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
         pycolmap.bundle_adjustment(best, _ba_options(conf))
     pp = conf["principal_point"]
     if pp["refine"] and not conf["ba_refine_principal_point"]:
+        ba_options = _ba_options(conf)
         for k in list(models):
-            models[k], _ = principal_point.refine(models[k], _ba_options(conf), float(pp["max_sigma"]),
-                                                  int(pp["min_images"]))
+            models[k], _ = principal_point.refine(models[k], ba_options, float(pp["max_sigma"]), int(pp["min_images"]))
     models = _ordered(models)
     shutil.rmtree(scratch)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.

@@ -41,7 +41,8 @@ class Decision:
 def _adjust(rec: pycolmap.Reconstruction, refine: set[int], options: pycolmap.BundleAdjustmentOptions
             ) -> pycolmap.CeresBundleAdjuster | None:
     """Global BA of ``rec`` in place, principal points free for the cameras in ``refine`` (the intrinsics
-    of the other cameras held constant); the adjuster, or None when the solution is not usable."""
+    of the other cameras held constant); the adjuster, or None when COLMAP fails or the solution is not
+    usable (the caller then keeps the centre, never fails the run)."""
     opts = options.__copy__()
     opts.refine_principal_point = True
     config = pycolmap.BundleAdjustmentConfig()
@@ -51,9 +52,13 @@ def _adjust(rec: pycolmap.Reconstruction, refine: set[int], options: pycolmap.Bu
         if camera_id not in refine:
             config.set_constant_cam_intrinsics(camera_id)
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
-    summary = adjuster.solve()
-    return adjuster if summary.is_solution_usable() else None
+    try:
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(opts, config, rec)
+        usable = adjuster.solve().is_solution_usable()
+    except (RuntimeError, ValueError) as exc:
+        logger.warning("principal-point refinement failed (%s): principal points kept at the centre", exc)
+        return None
+    return adjuster if usable else None
 
 
 def _sigma(covariance: pycolmap.BACovariance | None, camera: pycolmap.Camera) -> float:
@@ -78,16 +83,12 @@ def refine(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptio
     if not candidates:
         return rec, []
     trial = pycolmap.Reconstruction(rec)
+    adjuster = _adjust(trial, set(candidates), options)
     covariance = None
-    try:
-        adjuster = _adjust(trial, set(candidates), options)
-        if adjuster is not None:
-            cov_options = pycolmap.BACovarianceOptions()
-            cov_options.damping = COVARIANCE_DAMPING
-            covariance = pycolmap.estimate_ba_covariance(cov_options, trial, adjuster)
-    except (RuntimeError, ValueError) as exc:  # a COLMAP failure keeps the centre, never the run
-        logger.warning("principal-point refinement failed (%s): principal points kept at the centre", exc)
-        return rec, [Decision(c, counts[c], float("nan"), 0.0, False) for c in candidates]
+    if adjuster is not None:
+        cov_options = pycolmap.BACovarianceOptions()
+        cov_options.damping = COVARIANCE_DAMPING
+        covariance = pycolmap.estimate_ba_covariance(cov_options, trial, adjuster)  # None when it fails
     decisions = []
     for camera_id in candidates:
         before, after = rec.cameras[camera_id], trial.cameras[camera_id]
@@ -107,11 +108,6 @@ def refine(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptio
         return rec, decisions
     if accepted != set(candidates):
         trial = pycolmap.Reconstruction(rec)
-        try:
-            usable = _adjust(trial, accepted, options) is not None
-        except (RuntimeError, ValueError) as exc:
-            logger.warning("principal-point refinement failed (%s): principal points kept at the centre", exc)
-            usable = False
-        if not usable:
+        if _adjust(trial, accepted, options) is None:
             return rec, [Decision(d.camera_id, d.images, d.sigma, d.shift, False) for d in decisions]
     return trial, decisions

@@ -16,20 +16,10 @@ from pipeline.evaluate import evaluate
 from pipeline.mapping import load_models
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
+from pipeline.synth.geometry import look_at
 
 SIZE = (960, 720)
 TRUE_SHIFT = (21.0, -13.0)  # pixels from the centre
-
-
-def _look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> pycolmap.Rigid3d:
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    c, s = np.cos(roll), np.sin(roll)
-    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ R
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
 
 
 def _model(focal_factor: float, n_images: int = 10, per_image: bool = False, seed: int = 0,
@@ -56,7 +46,8 @@ def _model(focal_factor: float, n_images: int = 10, per_image: bool = False, see
             angle = np.radians(-40 + 80 * i / max(count - 1, 1) + 7 * g)
             distance = 8.0 * factor
             centre = np.array([distance * np.sin(angle), -distance * np.cos(angle), 1.0 + 0.5 * np.sin(3 * i)])
-            pose = _look_at(centre, np.array([0.0, 0.0, 1.0]), np.radians(rng.uniform(-10, 10)))
+            R, t = look_at(centre, np.array([0.0, 0.0, 1.0]), np.radians(rng.uniform(-10, 10)))
+            pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
             cam = pose.matrix() @ np.c_[xyz, np.ones(len(xyz))].T
             uv = (f * cam[:2] / cam[2]).T + truth[camera_id] + rng.normal(scale=0.3, size=(len(xyz), 2))
             inside = (cam[2] > 0) & (uv[:, 0] > 0) & (uv[:, 0] < w) & (uv[:, 1] > 0) & (uv[:, 1] < h)
@@ -128,7 +119,7 @@ def test_colmap_failures_keep_the_centre(monkeypatch: pytest.MonkeyPatch) -> Non
     def failing(*args):
         raise RuntimeError("Ceres failed")
 
-    monkeypatch.setattr(principal_point, "_adjust", failing)
+    monkeypatch.setattr(pycolmap, "create_default_ceres_bundle_adjuster", failing)
     kept, decisions = principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3)
     assert kept is rec and [d.refined for d in decisions] == [False]
 

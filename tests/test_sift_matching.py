@@ -11,8 +11,12 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.config import load_config
+from pipeline.evaluate import evaluate
 from pipeline.matchers import sift
 from pipeline.matchers.sift import SiftFeatures, SiftMatcher, match_descriptors
+from pipeline.reconstruct import run
+from pipeline.synth import make_scene
 
 
 def reference(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.85, mutual: bool = True):
@@ -255,11 +259,6 @@ def test_a_low_contrast_threshold_only_fills_an_unfilled_budget() -> None:
 
 @pytest.mark.slow
 def test_low_texture_scene_registers_with_the_default_threshold(tmp_path: Path) -> None:
-    from pipeline.config import load_config
-    from pipeline.evaluate import evaluate
-    from pipeline.reconstruct import run
-    from pipeline.synth import make_scene
-
     make_scene(tmp_path / "data", n_images=12, seed=1, texture="low")  # nearly textureless surfaces
     labels, thresholds = tmp_path / "data/train/train_labels.csv", tmp_path / "data/train/train_thresholds.csv"
     registered, scores = {}, {}
