@@ -10,7 +10,9 @@ Modes (each (variant, size, mode, device) runs in a FRESH subprocess, so its pea
   convolutions, channels_last, each convolution and its GELU one oneDNN call), the fine map only on
   the tiles holding the matches' windows (when they are at most 70% of the map), no topic maps.
 * ``bf16``: ``after`` under bfloat16 autocast (what ``precision: auto`` picks on an AMX /
-  AVX-512 BF16 CPU).
+  AVX-512 BF16 CPU); skipped on a CPU where torch runs no bf16 convolution.
+* ``fp16``: ``after`` under float16 autocast, CUDA only (what ``precision: auto`` picks on a GPU with
+  tensor cores).
 * ``authors``: only with ``--authors-src PATH`` (a checkout of github.com/TruongKhang/TopicFM;
   nothing is downloaded): their ``src.models.topic_fm.TopicFM`` with the same weights, fp32. Their
   imports must resolve in this interpreter (einops, yacs, loguru, kornia 0.6.x, the version
@@ -50,7 +52,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SIZES = ("640x480", "1472x1104")
-MODES = ("raw", "after", "bf16")
+MODES = ("raw", "after", "bf16", "fp16")
 FIXTURES = REPO.parent / "shared" / "fixtures" / "topicfm_reference"
 DEFAULT_GAIN = 6**0.5
 
@@ -131,10 +133,10 @@ def build(mode: str, variant: str, gain: float, thr: float, device: str, authors
         model.sparse_fine_max_share = 0.0  # the whole fine map
     else:
         model.prepare_for_inference()
-    dtype = torch.bfloat16 if mode == "bf16" else torch.float32
+    dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(mode, torch.float32)
 
     def run(image0, image1):
-        with torch.inference_mode(), torch.autocast(device, dtype=dtype, enabled=mode == "bf16"):
+        with torch.inference_mode(), torch.autocast(device, dtype=dtype, enabled=dtype != torch.float32):
             return model({"image0": image0, "image1": image1}, with_topics=mode == "raw")
 
     return model, run
@@ -330,6 +332,11 @@ def main() -> None:
     if args.worker:
         print(json.dumps(worker(args, args.variants[0], args.sizes[0], args.modes[0], args.devices[0])))
         return
+    sys.path.insert(0, str(REPO))
+    from pipeline import hardware
+
+    print(f"hardware: {hardware.describe()}")
+    print(f"precision: auto picks {' / '.join(hardware.topicfm_precision('auto', 'cpu'))} on the CPU\n")
     if args.agreement:
         print(agreement_markdown(agreement(args)))
         return
@@ -344,6 +351,10 @@ def main() -> None:
         for variant in args.variants:
             for size in args.sizes:
                 for mode in modes:
+                    if mode == "fp16" and device != "cuda":
+                        continue  # fp16 autocast is for CUDA
+                    if mode == "bf16" and device == "cpu" and not hardware.bf16_convolution_runs():
+                        continue  # torch runs no bf16 convolution on this CPU
                     result = run_config(args, variant, size, mode, device)
                     if result is not None:
                         results.append(result)

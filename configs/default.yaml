@@ -41,13 +41,15 @@ matcher:
     max_size: 1472                       # longest side fed to the network (the paper's IMC setting)
     match_threshold: 0.25                # coarse dual-softmax confidence threshold (the authors' test setting)
     device: auto                         # auto | cpu | cuda
-    fp16: true                           # fp16 autocast on CUDA (ignored on CPU); with precision: auto
-    precision: auto                      # fp32 | bf16 | auto: fp16 on CUDA if fp16, bf16 on a CPU with AMX /
-                                         # AVX-512 BF16, else fp32. auto because bf16 agrees with fp32 closely
-                                         # (bench_topicfm.py --agreement; TopicFM-fast, fixture / 1472x1104
-                                         # texture: 95.7% / 98.9% of coarse matches kept, refined keypoints
-                                         # moved by median 0.02 / 0.01 px, p99 1.2 / 2.3 px) for ~1.8x less
-                                         # CPU time; fp32 stays equal to the authors' outputs to rounding
+    precision: auto                      # auto | fp32 | fp16 | bf16 (pipeline/hardware.py decides auto, logged once):
+                                         # on CUDA fp16 where the GPU has tensor cores (T4, A100, H100), else
+                                         # whichever of fp16 / fp32 it measures faster (P100); on a CPU bf16 where
+                                         # bf16 products are native (AMX / AVX-512 BF16), else fp32. bf16 agrees
+                                         # with fp32 closely (bench_topicfm.py --agreement; TopicFM-fast, fixture /
+                                         # 1472x1104 texture: 95.7% / 98.9% of coarse matches kept, refined
+                                         # keypoints moved by median 0.02 / 0.01 px) for ~1.8x less CPU time on
+                                         # AMX. fp16 on a CPU, bf16 on a GPU before compute capability 8.0, or bf16
+                                         # where torch cannot run it: one clear error before any work
     random_init: false                   # with weights: null, random published-width weights (benchmarks only)
     chunk_size: 1024                     # rows per chunk of the memory-bounded coarse matching (same matches)
     allow_pickle: false                  # accept checkpoints that also pickle Python objects; unpickling runs
@@ -58,6 +60,11 @@ matcher:
     root_sift: true         # RootSIFT descriptors (L1-normalise, sqrt)
     ratio: 0.85             # Lowe ratio test threshold
     mutual: true            # keep only mutual nearest neighbours
+    precision: auto         # auto | fp32 | bf16: the descriptor search; every choice gives the same matches, only
+                            # the time differs. auto: bf16 where bf16 products are native and faster (AMX; AVX-512
+                            # BF16 measured once per process), else fp32 (pipeline/hardware.py; logged once)
+    device: auto            # auto | cpu | cuda: where descriptor products run (auto: CUDA when present; extraction
+                            # is OpenCV on the CPU either way)
     contrast_threshold: 0.0025  # OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
                                 # so where an image has that many above 0.02 (COLMAP's default peak threshold)
                                 # nothing changes; low-texture images get weaker ones instead of none

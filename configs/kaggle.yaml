@@ -7,6 +7,6 @@ matcher:
     variant: fast
     max_size: 1472
     device: auto      # cuda when the session has a GPU
-    fp16: true
+    precision: auto   # fp16 on a T4 (tensor cores); on a P100 whichever of fp16 / fp32 runs faster
 mapping:
   num_threads: 4

@@ -81,17 +81,18 @@ SCHEMA: dict[str, Spec] = {
     "matcher.topicfm.max_size": _int(16, nullable=True),
     "matcher.topicfm.match_threshold": _num(0.0, 1.0),
     "matcher.topicfm.device": Spec(str, choices=("auto", "cpu", "cuda")),
-    "matcher.topicfm.fp16": BOOL,
     "matcher.topicfm.random_init": BOOL,
     "matcher.topicfm.chunk_size": _int(1),
     "matcher.topicfm.allow_pickle": BOOL,
-    "matcher.topicfm.precision": Spec(str, choices=("fp32", "bf16", "auto")),
+    "matcher.topicfm.precision": Spec(str, choices=("auto", "fp32", "fp16", "bf16")),
     "matcher.sift.max_size": _int(32, nullable=True),
     "matcher.sift.max_keypoints": _int(1),
     "matcher.sift.root_sift": BOOL,
     "matcher.sift.ratio": _num(1e-6, 1.0),
     "matcher.sift.mutual": BOOL,
     "matcher.sift.contrast_threshold": _num(0.0),
+    "matcher.sift.precision": Spec(str, choices=("auto", "fp32", "bf16")),
+    "matcher.sift.device": Spec(str, choices=("auto", "cpu", "cuda")),
     "merge.cell_px": _num(1e-6),
     "verification.threshold_px": _num(1e-6),
     "verification.scale_threshold": BOOL,
@@ -141,6 +142,13 @@ SCHEMA: dict[str, Spec] = {
     "fmatrix.threshold_px": _num(1e-6),
     "fmatrix.confidence": _num(0.0, 1.0),
     "fmatrix.max_iters": _int(1),
+}
+
+
+# Keys that existed once: a config that still sets one gets this hint instead of a bare "unknown key".
+RETIRED: dict[str, str] = {
+    "matcher.topicfm.fp16": "use matcher.topicfm.precision (auto | fp32 | fp16 | bf16; auto picks fp16 on GPUs with "
+                            "tensor cores)",
 }
 
 
@@ -219,6 +227,8 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
         node = config
         for i, part in enumerate(parts):
             if not isinstance(node, dict) or part not in node:
+                if ".".join(parts) in RETIRED:
+                    raise ConfigError(f"override {text!r}: {'.'.join(parts)} no longer exists: {RETIRED['.'.join(parts)]}")
                 where = ".".join(parts[:i]) or "<top level>"
                 known = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
                 raise ConfigError(f"override {text!r}: no key {part!r} in {where}; known keys: {known}")
@@ -303,6 +313,9 @@ def _check_tree(tree: dict, source: str, prefix: str = "") -> None:
     where = f"{source}: " if source else ""
     sections = _sections(defaults())
     unknown = [k for k in leaf_keys(tree) if k not in SCHEMA and k not in sections]
+    retired = [k for k in unknown if k in RETIRED]
+    if retired:
+        raise ConfigError(f"{where}{retired[0]} no longer exists: {RETIRED[retired[0]]}")
     if unknown:
         raise ConfigError(f"{where}unknown config key(s) {', '.join(unknown)} (see configs/default.yaml)")
     for key, spec in SCHEMA.items():

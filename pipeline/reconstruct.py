@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from pipeline import database, keypoints, mapping, match_pairs, pairs, verification
+from pipeline import database, hardware, keypoints, mapping, match_pairs, pairs, verification
 from pipeline.atomic import write_text_atomic
 from pipeline.cache import done_info, run_stage, stage_key
 from pipeline.cameras import CameraPrior, camera_groups, camera_priors
@@ -288,6 +288,7 @@ def start_run(config: dict, work: Path) -> MatcherProvider:
     to SIFT)."""
     work.mkdir(parents=True, exist_ok=True)
     save_config(config, work / "config.yaml")
+    logger.info("hardware: %s", hardware.describe())
     seed_everything(int(config["run"]["seed"]))
     set_colmap_log_level(int(config["run"]["colmap_log_level"]))
     matchers = MatcherProvider(config)

@@ -1,5 +1,7 @@
-"""SIFT matching: the fast matcher (bf16 candidates + exact float32 re-scoring) gives exactly the
-matches of the plain float32 computation (full similarity matrix, ``topk(2)``, ``argmax``)."""
+"""SIFT matching: every candidate search (bf16 products, float32 products on a device) followed by
+exact float32 re-scoring gives exactly the matches of the plain float32 computation (full similarity
+matrix, ``topk(2)``, ``argmax``). The bf16 search runs on any CPU (emulated where bf16 products are
+not native); the dense search runs here on the CPU, as it runs on a GPU."""
 
 from __future__ import annotations
 
@@ -13,8 +15,9 @@ import torch
 
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate
-from pipeline.matchers import sift
-from pipeline.matchers.sift import SiftFeatures, SiftMatcher, match_descriptors
+from pipeline.matchers import bf16_search
+from pipeline.matchers.nn_matching import DenseSearch, _normalised, exact_matches, match_descriptors
+from pipeline.matchers.sift import SiftFeatures, SiftMatcher
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
 
@@ -49,6 +52,13 @@ def assert_same_matches(got, want) -> None:
     np.testing.assert_array_equal(i1, r1)
     assert conf.dtype == np.float32
     np.testing.assert_allclose(conf, rconf, rtol=0, atol=1e-3)
+
+
+def dense_on_cpu(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.85, mutual: bool = True):
+    """The GPU path's search (float32 products, margins of its error bound), run on the CPU."""
+    x, y = _normalised(d0), _normalised(d1)
+    with torch.inference_mode():
+        return exact_matches(x, y, DenseSearch(x, y, "cpu"), ratio, mutual)
 
 
 def planted(n0: int, n1: int, seed: int, signed: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +98,8 @@ def test_random_descriptors_match_reference(n0, n1, seed, signed, mutual, ratio)
     want = reference(d0, d1, ratio, mutual)
     assert 50 < len(want[0]) < min(n0, n1)  # the ratio test keeps some, rejects others
     assert_same_matches(match_descriptors(d0, d1, ratio, mutual, small_product=0), want)
+    assert_same_matches(match_descriptors(d0, d1, ratio, mutual, search="fp32"), want)
+    assert_same_matches(dense_on_cpu(d0, d1, ratio, mutual), want)
 
 
 def near_ties(n: int = 300, k: int = 20, seed: int = 9) -> tuple[np.ndarray, np.ndarray]:
@@ -117,10 +129,12 @@ def test_near_ties_match_reference() -> None:
     want = reference(d0, d1)
     assert 100 < len(want[0]) < len(d0)  # competitors take some columns from the true rows
     assert_same_matches(match_descriptors(d0, d1, 0.85, True, small_product=0), want)
+    assert_same_matches(match_descriptors(d0, d1, 0.85, True, search="fp32"), want)
+    assert_same_matches(dense_on_cpu(d0, d1), want)
 
 
 def test_nothing_kept_and_one_chunk_plus_one_column() -> None:
-    d0, d1 = planted(600, 129, 7)  # N1 = _CHUNK + 1: the last chunk holds one real column
+    d0, d1 = planted(600, 129, 7)  # N1 = CHUNK + 1: the last chunk holds one real column
     assert_same_matches(match_descriptors(d0, d1, 0.85, True, small_product=0), reference(d0, d1))
     want = reference(d0, d1, 0.01)
     assert 0 < len(want[0]) < 10  # near-copies only
@@ -177,6 +191,8 @@ def test_real_sift_features_match_reference(sift_pair) -> None:
     want = reference(f0.descriptors, f1.descriptors)
     assert len(want[0]) > 300
     assert_same_matches(match_descriptors(f0.descriptors, f1.descriptors, 0.85, True), want)
+    assert_same_matches(dense_on_cpu(f0.descriptors, f1.descriptors), want)
+    assert_same_matches(match_descriptors(f0.descriptors, f1.descriptors, 0.85, True, search="fp32"), want)
     out = SiftMatcher().match_features(f0, f1)
     np.testing.assert_array_equal(out["keypoints0"], f0.keypoints[want[0]])
     np.testing.assert_array_equal(out["keypoints1"], f1.keypoints[want[1]])
@@ -209,10 +225,10 @@ def test_error_bound_holds(source, sift_pair) -> None:
     x = torch.nn.functional.normalize(torch.from_numpy(d0), dim=1)
     y = torch.nn.functional.normalize(torch.from_numpy(d1), dim=1)
     xb, yb = x.bfloat16(), y.bfloat16()
-    err_x, err_y = sift._bf16_error_bounds(x, xb, y, yb)
+    err_x, err_y = bf16_search.error_bounds(x, xb, y, yb)
     exact = (x @ y.T).double()
     rounded = (xb @ yb.T).double()
-    low, high = sift._rounding_interval(sift._to_keys_((xb @ yb.T).view(torch.int16)))
+    low, high = bf16_search.rounding_interval(bf16_search.to_keys_((xb @ yb.T).view(torch.int16)))
     assert bool(((low <= rounded) & (rounded <= high)).all())
     bound = torch.minimum(err_x[:, None], err_y[None, :])
     # The float32 value before bf16 rounding lies in [low, high]: the bound covers |that - exact|.

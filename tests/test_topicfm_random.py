@@ -40,6 +40,7 @@ def test_fused_conv_gelu_equals_conv_then_gelu(monkeypatch) -> None:
     import torch.nn.functional as F
 
     import pipeline.topicfm.backbone as backbone
+    from pipeline import hardware
 
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(1, 16, 24, 30, generator=gen).contiguous(memory_format=torch.channels_last)
@@ -50,10 +51,15 @@ def test_fused_conv_gelu_equals_conv_then_gelu(monkeypatch) -> None:
         got = backbone.conv_gelu(x, w, b, stride, pad)
         assert got.shape == expected.shape
         torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
-        with torch.autocast("cpu", dtype=torch.bfloat16):  # follows the autocast like F.conv2d
-            low = backbone.conv_gelu(x, w, b, stride, pad)
-        assert low.dtype == torch.bfloat16
-        torch.testing.assert_close(low.float(), expected, atol=0.05, rtol=0.02)
+        if hardware.bf16_convolution_runs():
+            # follows the autocast like F.conv2d: fused where oneDNN runs bf16 here, the plain path elsewhere
+            for fused in (True, False) if hardware.fused_conv_gelu_runs(torch.bfloat16) else (False,):
+                with hardware.forced(fused_conv_gelu=fused), torch.autocast("cpu", dtype=torch.bfloat16):
+                    low = backbone.conv_gelu(x, w, b, stride, pad)
+                assert low.dtype == torch.bfloat16
+                torch.testing.assert_close(low.float(), expected, atol=0.05, rtol=0.02)
+    with hardware.forced(fused_conv_gelu=False):  # a dtype oneDNN refuses here: plain path, same values
+        torch.testing.assert_close(backbone.conv_gelu(x, w, b, (1, 1), (1, 1)), F.gelu(F.conv2d(x, w, b, 1, 1)))
     monkeypatch.setattr(backbone, "_CONV_GELU", None)  # a build without the fused op: plain path, same values
     torch.testing.assert_close(backbone.conv_gelu(x, w, b, (1, 1), (1, 1)), F.gelu(F.conv2d(x, w, b, 1, 1)))
 

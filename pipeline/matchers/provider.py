@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from pipeline.cache import stage_key
+from pipeline.config import ConfigError
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import Matcher
 
@@ -59,6 +60,8 @@ class MatcherProvider:
         if source == "weights":
             try:
                 return load_matcher("topicfm", **tconf)  # resolves device "auto" itself
+            except ConfigError:  # a device or precision this hardware cannot run: said as it is
+                raise
             except (ValueError, OSError) as exc:  # unreadable or mismatched checkpoint: never silently SIFT
                 message = str(exc) if str(weights) in str(exc) else f"{weights}: {exc}"
                 raise WeightsError(f"cannot use the TopicFM weights (matcher.topicfm.weights): {message}") from None

@@ -7,17 +7,17 @@ pixel-centre convention x_orig = (x_net + 0.5) * sx - 0.5 (the same as the SIFT 
 pixel centre maps to a pixel centre. ``max_size=None`` feeds the image as is (sides must then be
 multiples of 16).
 
-Precision (``precision``): ``fp32``; ``bf16`` (autocast: convolutions and matrix products in
+Precision (``precision``): ``fp32``; ``bf16`` (CPU autocast: convolutions and matrix products in
 bfloat16, normalisations, the residual stream of the transformer and the coarse matching in
-float32); ``auto``: fp16 autocast on CUDA when ``fp16`` is true (fp32 when false), bf16 on a CPU
-whose /proc/cpuinfo flags report AMX (``amx_bf16``) or AVX-512 BF16 (``avx512_bf16``), fp32
-otherwise. The model is prepared for inference once loaded (BatchNorm folded into the convolutions,
-channels_last backbone; fp32 outputs equal the raw network's to float rounding).
+float32); ``fp16`` (the same on CUDA); ``auto``: what :func:`pipeline.hardware.topicfm_precision`
+finds fast on this hardware (logged once). A precision the hardware cannot run is a ConfigError
+naming the key, raised when the matcher is built. The model is prepared for inference once loaded
+(BatchNorm folded into the convolutions, channels_last backbone; fp32 outputs equal the raw
+network's to float rounding).
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 from typing import Any
 
@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 import torch
 
+from pipeline import hardware
 from pipeline.cache import file_sha1
 from pipeline.config import defaults
 from pipeline.images import to_gray
@@ -36,33 +37,8 @@ from pipeline.topicfm.weights import RELEASE_HINT, load_topicfm
 logger = logging.getLogger(__name__)
 
 DIVISOR = 16
-PRECISIONS = ("fp32", "bf16", "auto")
 _AUTOCAST_DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16}
 
-
-@functools.lru_cache(maxsize=1)
-def cpu_has_bf16() -> bool:
-    """Whether this CPU does bfloat16 matrix arithmetic natively (AMX or AVX-512 BF16, /proc/cpuinfo flags)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:
-        pass
-    return False
-
-
-def resolve_precision(precision: str, device: torch.device, fp16: bool) -> str:
-    """The precision actually run ('fp32', 'bf16' or 'fp16') for a ``precision`` setting on ``device``."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"TopicFM precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "fp16" if fp16 else "fp32"
-    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
 
 # Options and their defaults: the ``matcher.topicfm`` section of configs/default.yaml (documented there).
 default_conf: dict[str, Any] = defaults("matcher.topicfm")
@@ -100,11 +76,9 @@ class TopicFMMatcher:
         if unknown:
             raise ValueError(f"unknown TopicFM options {sorted(unknown)}; known: {sorted(default_conf)}")
         self.conf = {**default_conf, **conf}
-        device = self.conf["device"]
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
-        self.device = torch.device(device)
-        self.precision = resolve_precision(str(self.conf["precision"]), self.device, bool(self.conf["fp16"]))
+        self.device = torch.device(hardware.resolve_device(str(self.conf["device"]), "matcher.topicfm.device"))
+        self.precision, why = hardware.topicfm_precision(str(self.conf["precision"]), self.device.type)
+        hardware.log_once("TopicFM", f"{self.precision} on {self.device.type}", why)
         self.model = self._build_model().to(self.device).prepare_for_inference()
         self._weights_digest = file_sha1(self.conf["weights"]) if self.conf["weights"] is not None else None
         self.model.conf["match"]["thr"] = float(self.conf["match_threshold"])

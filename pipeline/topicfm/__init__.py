@@ -7,7 +7,7 @@ context merging), ``coarse_matching`` (dual-softmax, threshold, border, mutual N
 ``weights`` (strict checkpoint loading), ``topic_picture`` (covisible-topic visualisation). The
 matcher wrapper is ``pipeline.matchers.topicfm.TopicFMMatcher``; it calls
 ``TopicFM.prepare_for_inference()`` (BatchNorm folded, channels_last) after loading, and picks the
-precision (``precision``: fp32 | bf16 | auto). The raw network stays bit-exact with the authors'.
+precision (``precision``: auto | fp32 | fp16 | bf16). The raw network stays bit-exact with the authors'.
 """
 
 from pipeline.topicfm.model import TopicFM, default_conf

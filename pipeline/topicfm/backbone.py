@@ -27,6 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipeline import hardware
+
 _CONV_GELU = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
 
@@ -36,11 +38,13 @@ def conv_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, 
 
     Follows a CPU autocast the way F.conv2d does (input, weight and bias in the autocast dtype).
     The plain path runs instead where the fused op does not apply: no such op in this build, not
-    on CPU, dtypes other than float32 / bfloat16, or gradients needed (the op has no backward).
+    on CPU, dtypes other than float32 / bfloat16, a dtype oneDNN refuses on this CPU (bf16 without
+    AVX-512 BW/VL/DQ or AVX-NE-CONVERT: :func:`pipeline.hardware.fused_conv_gelu_runs`), or gradients
+    needed (the op has no backward).
     """
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
     if (_CONV_GELU is None or x.device.type != "cpu" or not torch.backends.mkldnn.enabled
-            or dtype not in (torch.float32, torch.bfloat16)
+            or dtype not in (torch.float32, torch.bfloat16) or not hardware.fused_conv_gelu_runs(dtype)
             or (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))):
         return F.gelu(F.conv2d(x, weight, bias, stride, padding))
     x, weight = x.to(dtype), weight.to(dtype)
