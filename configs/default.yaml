@@ -143,6 +143,9 @@ imc2025:
 run:
   seed: 0
   colmap_log_level: 2     # pycolmap's glog level: 0 info, 1 warnings, 2 errors only
+  colmap_timeout_s: 3600  # every COLMAP call (database writing, each mapping) runs in a child process that is stopped
+                          # past this many seconds (null: no limit); incremental mapping is also asked to finish by
+                          # half of it, returning the models it has (the scene is then redone by the next run)
   executor: local         # pair matching: local (this process) | ray (Ray actors; see bench/README_ray.md)
   ray:                    # used with executor: ray
     address: null         # null: start a local Ray instance sized to this machine; else join it (e.g. "auto", "HOST:6379")

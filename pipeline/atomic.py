@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import glob
 import io
 import os
 import tempfile
@@ -40,6 +41,16 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             tmp_path.unlink()
 
 
+def remove_stale_temporaries(path: str | os.PathLike) -> None:
+    """Delete the temporary siblings ``atomic_path`` makes for ``path`` (``.<name>.*``, with SQLite's
+    ``-wal`` / ``-shm`` beside a database) that a killed or crashed process left behind."""
+    path = Path(path)
+    if path.parent.is_dir():
+        for stale in path.parent.glob(f".{glob.escape(path.name)}.*"):
+            if stale.is_file():
+                stale.unlink(missing_ok=True)
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (UTF-8)."""
     with atomic_path(path) as tmp:
@@ -66,9 +77,13 @@ def h5_atomic(path: str | os.PathLike) -> Iterator[h5py.File]:
 
 
 def write_csv_atomic(path: str | os.PathLike, header: list[str], rows: Iterable[list]) -> None:
-    """Write a CSV (``\n`` line ends) atomically."""
+    """Write a CSV (``\n`` line ends) atomically. A row with a carriage return in a value (a file name
+    may hold one) is written with every value quoted: the csv module quotes only the line terminator's
+    characters, and an unquoted CR would split the row for every reader."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
+    quoted = csv.writer(buf, lineterminator="\n", quoting=csv.QUOTE_ALL)
     writer.writerow(header)
-    writer.writerows(rows)
+    for row in rows:
+        (quoted if any("\r" in str(v) for v in row) else writer).writerow(row)
     write_text_atomic(path, buf.getvalue())

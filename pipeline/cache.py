@@ -1,22 +1,28 @@
 """The one cache mechanism of the stages: an output counts as done only when its ``.done.json``
-sidecar holds the same key.
+sidecar holds the same key and the output still has the content the stage wrote.
 
 A stage's key hashes its own settings, the keys of the stages it reads and the identity (content
 hash) of the images it depends on, so changing a setting or an image reruns that stage and every
-stage after it, while a rerun with the same inputs reuses it. Matching additionally resumes pair by
-pair inside its own file (:class:`pipeline.io.matches_h5.MatchesWriter`).
+stage after it, while a rerun with the same inputs reuses it. The sidecar also records the output's
+fingerprint (size and SHA-1 of the file, or of every file of a folder): an output that was deleted,
+truncated or overwritten since is recomputed, with a warning naming it, instead of being trusted.
+Matching additionally resumes pair by pair inside its own file
+(:class:`pipeline.io.matches_h5.MatchesWriter`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pipeline.atomic import write_text_atomic
+from pipeline.atomic import remove_stale_temporaries, write_text_atomic
+from pipeline.paths import remove_tree
+
+logger = logging.getLogger(__name__)
 
 
 def stage_key(*parts: Any) -> str:
@@ -40,16 +46,40 @@ def sidecar(output: str | Path) -> Path:
     return output.with_name(output.name + ".done.json")
 
 
+def fingerprint(output: str | Path) -> dict[str, list]:
+    """Size and SHA-1 of a file (key ``""``), or of every file under a folder (keys: relative paths)."""
+    output = Path(output)
+    files = [output] if output.is_file() else sorted(p for p in output.rglob("*") if p.is_file())
+    return {("" if p == output else p.relative_to(output).as_posix()): [p.stat().st_size, file_sha1(p)] for p in files}
+
+
 def is_done(output: str | Path, key: str) -> bool:
-    """True when ``output`` exists and was completed with this ``key``."""
+    """True when ``output`` exists, was completed with this ``key``, and still has the content recorded
+    then (a sidecar without a fingerprint, from an older run, is trusted)."""
     output = Path(output)
     meta = sidecar(output)
     if not output.exists() or not meta.exists():
         return False
     try:
-        return json.loads(meta.read_text(encoding="utf-8")).get("key") == key
+        info = json.loads(meta.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
+    if not isinstance(info, dict) or info.get("key") != key:
+        return False
+    recorded = info.get("fingerprint")
+    if recorded is None:
+        return True
+    try:
+        now = fingerprint(output)
+    except OSError:
+        now = None
+    if now != recorded:
+        now = now or {}
+        changed = sorted(k for k in set(recorded) | set(now) if recorded.get(k) != now.get(k))
+        where = ", ".join(str(output / k) if k else str(output) for k in changed[:3]) or str(output)
+        logger.warning("%s changed since its stage wrote it (%s): recomputing it", output, where)
+        return False
+    return True
 
 
 def done_info(output: str | Path) -> dict:
@@ -61,8 +91,9 @@ def done_info(output: str | Path) -> dict:
 
 
 def mark_done(output: str | Path, key: str, **info: Any) -> None:
-    """Record that ``output`` is complete for ``key`` (plus free-form info for people reading it)."""
-    write_text_atomic(sidecar(output), json.dumps({"key": key, **info}, indent=1, sort_keys=True, default=str))
+    """Record that ``output`` is complete for ``key``, with its fingerprint (plus free-form info for people)."""
+    record = {"key": key, **info, "fingerprint": fingerprint(output)}
+    write_text_atomic(sidecar(output), json.dumps(record, indent=1, sort_keys=True, default=str))
 
 
 def invalidate(output: str | Path, remove_output: bool = True) -> None:
@@ -71,12 +102,8 @@ def invalidate(output: str | Path, remove_output: bool = True) -> None:
     meta = sidecar(output)
     if meta.exists():
         meta.unlink()
-    if not remove_output:
-        return
-    if output.is_dir():
-        shutil.rmtree(output)
-    elif output.exists():
-        output.unlink()
+    if remove_output:
+        remove_tree(output, output.parent)
 
 
 def run_stage(output: str | Path, key: str, compute: Callable[[], dict | None], resumable: bool = False) -> str:
@@ -90,7 +117,8 @@ def run_stage(output: str | Path, key: str, compute: Callable[[], dict | None], 
     """
     if is_done(output, key):
         return "cached"
-    invalidate(output, remove_output=not resumable)
+    invalidate(output, remove_output=not resumable)  # a resumable output checks its own parts (pair by pair)
+    remove_stale_temporaries(output)  # what a killed or crashed earlier attempt left beside it
     info = compute() or {}
     if info.get("complete") is False:
         return "incomplete"

@@ -26,6 +26,12 @@ CONFIG_DIR = _CHECKOUT_CONFIGS if _CHECKOUT_CONFIGS.is_dir() else Path(__file__)
 DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
 
 MAX_SEED = 2**31 - 1 - 20  # OpenCV and pycolmap take 32-bit seeds; mapping attempts add up to 19
+# Upper bounds of the integer keys (every integer has one, so a huge value is a config error, not a crash deep in
+# OpenCV or COLMAP): counts of keypoints, pairs, inliers and images; image sides; RANSAC iterations; threads.
+MAX_COUNT = 10_000_000
+MAX_SIDE = 1 << 15
+MAX_ITERS = 100_000_000
+MAX_THREADS = 1024
 MATCHERS = ("topicfm", "sift")
 CAMERA_MODES = ("auto", "per_size", "per_image")
 PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
@@ -59,34 +65,34 @@ BOOL, PATH = Spec(bool), Spec(str, nullable=True)
 
 SCHEMA: dict[str, Spec] = {
     "pairs.strategies": Spec(list, items=PAIR_STRATEGIES),
-    "pairs.exhaustive_below": _int(0),
-    "pairs.retrieval.top_k": _int(1),
+    "pairs.exhaustive_below": _int(0, MAX_COUNT),
+    "pairs.retrieval.top_k": _int(1, MAX_COUNT),
     "pairs.retrieval.min_similarity": _num(-1.0, 1.0),
-    "pairs.retrieval.max_extra": _int(0),
-    "pairs.retrieval.min_pairs_per_image": _int(0),
-    "pairs.retrieval.vocabulary_size": _int(1),
-    "pairs.retrieval.max_size": _int(32),
-    "pairs.retrieval.max_keypoints": _int(1),
-    "pairs.retrieval.query_expansion": _int(0),
+    "pairs.retrieval.max_extra": _int(0, MAX_COUNT),
+    "pairs.retrieval.min_pairs_per_image": _int(0, MAX_COUNT),
+    "pairs.retrieval.vocabulary_size": _int(1, 4096),
+    "pairs.retrieval.max_size": _int(32, MAX_SIDE),
+    "pairs.retrieval.max_keypoints": _int(1, MAX_COUNT),
+    "pairs.retrieval.query_expansion": _int(0, MAX_COUNT),
     "pairs.retrieval.connect": BOOL,
-    "pairs.prematch.max_size": _int(32),
-    "pairs.prematch.max_keypoints": _int(1),
-    "pairs.prematch.min_inliers": _int(8),
+    "pairs.prematch.max_size": _int(32, MAX_SIDE),
+    "pairs.prematch.max_keypoints": _int(1, MAX_COUNT),
+    "pairs.prematch.min_inliers": _int(8, MAX_COUNT),
     "pairs.prematch.threshold_px": _num(1e-6),
-    "pairs.prematch.max_iters": _int(1),
-    "pairs.topics.top_k": _int(1),
+    "pairs.prematch.max_iters": _int(1, MAX_ITERS),
+    "pairs.topics.top_k": _int(1, MAX_COUNT),
     "matcher.name": Spec(str, choices=MATCHERS),
     "matcher.topicfm.weights": PATH,
     "matcher.topicfm.variant": Spec(str, choices=("fast", "plus")),
-    "matcher.topicfm.max_size": _int(16, nullable=True),
+    "matcher.topicfm.max_size": _int(16, MAX_SIDE, nullable=True),
     "matcher.topicfm.match_threshold": _num(0.0, 1.0),
     "matcher.topicfm.device": Spec(str, choices=("auto", "cpu", "cuda")),
     "matcher.topicfm.random_init": BOOL,
-    "matcher.topicfm.chunk_size": _int(1),
+    "matcher.topicfm.chunk_size": _int(1, MAX_COUNT),
     "matcher.topicfm.allow_pickle": BOOL,
     "matcher.topicfm.precision": Spec(str, choices=("auto", "fp32", "fp16", "bf16")),
-    "matcher.sift.max_size": _int(32, nullable=True),
-    "matcher.sift.max_keypoints": _int(1),
+    "matcher.sift.max_size": _int(32, MAX_SIDE, nullable=True),
+    "matcher.sift.max_keypoints": _int(1, MAX_COUNT),
     "matcher.sift.root_sift": BOOL,
     "matcher.sift.ratio": _num(1e-6, 1.0),
     "matcher.sift.mutual": BOOL,
@@ -97,51 +103,52 @@ SCHEMA: dict[str, Spec] = {
     "verification.threshold_px": _num(1e-6),
     "verification.scale_threshold": BOOL,
     "verification.confidence": _num(0.0, 1.0),
-    "verification.max_iters": _int(1),
-    "verification.min_inliers": _int(8),
+    "verification.max_iters": _int(1, MAX_ITERS),
+    "verification.min_inliers": _int(8, MAX_COUNT),
     "cameras.model": Spec(str, choices=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")),
     "cameras.mode": Spec(str, choices=CAMERA_MODES),
     "cameras.fallback_per_image": BOOL,
     "cameras.fallback_error_ratio": _num(1.0),
     "cameras.focal_prior": _num(1e-3),
     "mapping.method": Spec(str, choices=("incremental", "global")),
-    "mapping.min_model_size": _int(2),
+    "mapping.min_model_size": _int(2, MAX_COUNT),
     "mapping.multiple_models": BOOL,
     "mapping.seed": _int(0, MAX_SEED),
-    "mapping.num_threads": _int(-1),
-    "mapping.min_num_matches": _int(1),
-    "mapping.init_min_num_inliers": _int(1),
-    "mapping.abs_pose_min_num_inliers": _int(1),
+    "mapping.num_threads": _int(-1, MAX_THREADS),
+    "mapping.min_num_matches": _int(1, MAX_COUNT),
+    "mapping.init_min_num_inliers": _int(1, MAX_COUNT),
+    "mapping.abs_pose_min_num_inliers": _int(1, MAX_COUNT),
     "mapping.ba_refine_principal_point": BOOL,
     "mapping.attempts": _int(1, 20),
     "mapping.merge_models": BOOL,
-    "mapping.merge.min_inliers": _int(3),
+    "mapping.merge.min_inliers": _int(3, MAX_COUNT),
     "mapping.merge.max_relative_error": _num(0.0001, 1.0),
-    "mapping.merge.min_num_matches": _int(1),
+    "mapping.merge.min_num_matches": _int(1, MAX_COUNT),
     "mapping.relaxed_pass": BOOL,
-    "mapping.relaxed.min_num_matches": _int(1),
-    "mapping.relaxed.abs_pose_min_num_inliers": _int(3),
+    "mapping.relaxed.min_num_matches": _int(1, MAX_COUNT),
+    "mapping.relaxed.abs_pose_min_num_inliers": _int(3, MAX_COUNT),
     "mapping.relaxed.abs_pose_min_inlier_ratio": _num(0.0, 1.0),
     "mapping.relaxed.abs_pose_max_error": _num(0.1),
-    "mapping.relaxed.max_reg_trials": _int(1),
+    "mapping.relaxed.max_reg_trials": _int(1, 1000),
     "mapping.final_ba": BOOL,
     "mapping.principal_point.refine": BOOL,
     "mapping.principal_point.max_sigma": _num(0.0, 1.0),
-    "mapping.principal_point.min_images": _int(2),
-    "imc2025.min_model_size": _int(2),
-    "imc2025.min_cluster_size": _int(1),
+    "mapping.principal_point.min_images": _int(2, MAX_COUNT),
+    "imc2025.min_model_size": _int(2, MAX_COUNT),
+    "imc2025.min_cluster_size": _int(1, MAX_COUNT),
     "imc2025.split_components": BOOL,
     "run.seed": _int(0, MAX_SEED),
     "run.colmap_log_level": _int(0, 3),
+    "run.colmap_timeout_s": Spec(float, 1.0, 7 * 24 * 3600.0, nullable=True),
     "run.executor": Spec(str, choices=("local", "ray")),
     "run.ray.address": PATH,
-    "run.ray.num_workers": _int(1),
+    "run.ray.num_workers": _int(1, MAX_THREADS),
     "run.ray.gpus_per_worker": _num(0.0),
     "run.ray.parallel_scenes": BOOL,
     "run.ray.cpus_per_worker": _num(0.0),
     "fmatrix.threshold_px": _num(1e-6),
     "fmatrix.confidence": _num(0.0, 1.0),
-    "fmatrix.max_iters": _int(1),
+    "fmatrix.max_iters": _int(1, MAX_ITERS),
 }
 
 
@@ -190,18 +197,22 @@ def defaults(section: str | None = None) -> dict:
     return copy.deepcopy(node)
 
 
-def load_config_file(path: str | Path) -> dict:
-    """Read a YAML config, resolving its optional ``base`` chain (the default config is the root)."""
+def load_config_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """Read a YAML config, resolving its optional ``base`` chain (the default config is the root); a
+    chain that comes back to a file it already read is a ConfigError naming the loop."""
     path = Path(path)
     if not path.exists() and not path.is_absolute() and (CONFIG_DIR / path).exists():
         path = CONFIG_DIR / path
+    if path.resolve() in _chain:
+        loop = " -> ".join(str(p) for p in (*_chain, path.resolve()))
+        raise ConfigError(f"{path}: its base: chain comes back to itself ({loop})")
     data = _read_yaml(path)
     base_name = data.pop("base", None)
     if base_name is None:
         if path.resolve() == DEFAULT_CONFIG.resolve():  # the root of every chain
             return data
         return deep_merge(defaults(), data)
-    return deep_merge(load_config_file((path.parent / str(base_name)).resolve()), data)
+    return deep_merge(load_config_file((path.parent / str(base_name)).resolve(), (*_chain, path.resolve())), data)
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -269,10 +280,11 @@ def _describe(spec: Spec) -> str:
         what = f"a list of {', '.join(spec.items or ())}"
     else:
         what = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}[spec.kind]  # type: ignore[index]
+        fmt = (lambda v: str(int(v))) if spec.kind is int else (lambda v: f"{v:g}")
         if spec.low is not None and spec.high is not None:
-            what += f" in [{spec.low:g}, {spec.high:g}]"
+            what += f" in [{fmt(spec.low)}, {fmt(spec.high)}]"
         elif spec.low is not None:
-            what += f" >= {spec.low:g}"
+            what += f" >= {fmt(spec.low)}"
     return what + (" or null" if spec.nullable else "")
 
 

@@ -15,12 +15,13 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from pipeline.atomic import atomic_path
+from pipeline.atomic import atomic_path, remove_stale_temporaries
 from pipeline.cameras import CameraPrior
 from pipeline.geometry import shift_fundamental
 from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
 from pipeline.io.pairs_file import Pair
 from pipeline.io.verified_h5 import Verified, read_verified
+from pipeline.isolation import run_isolated
 
 logger = logging.getLogger(__name__)
 
@@ -90,9 +91,24 @@ def _fill(tmp: Path, names: list[str], groups: dict[str, int], priors: dict[str,
 
 
 def run(conf: dict, priors: dict[str, CameraPrior], groups: dict[str, int], keypoints_path: Path, verified_path: Path,
-        pairs: list[Pair], out: Path) -> dict[str, int]:
+        pairs: list[Pair], out: Path, timeout: float | None = None) -> dict[str, int]:
     """Stage 5 as a step of the pipeline (``conf``: the ``cameras`` section): write ``out`` from the
-    merged keypoints and the verified pairs, with the cameras of ``groups``."""
+    merged keypoints and the verified pairs, with the cameras of ``groups``.
+
+    It runs in a child process (:func:`pipeline.isolation.run_isolated`): SQLite failing on a full disk
+    can abort COLMAP's process, and then only the child dies; its temporary files are removed and
+    the failure is raised here (ENOSPC when the disk is full).
+    """
+    try:
+        return run_isolated(_from_files, (conf["model"], priors, groups, Path(keypoints_path), Path(verified_path),
+                                          list(pairs), Path(out)), f"writing {out}", timeout, disk=Path(out).parent)
+    except BaseException:
+        remove_stale_temporaries(out)
+        raise
+
+
+def _from_files(model: str, priors: dict[str, CameraPrior], groups: dict[str, int], keypoints_path: Path,
+                verified_path: Path, pairs: list[Pair], out: Path) -> dict[str, int]:
+    """The body of :func:`run`, in the child process."""
     raw = read_merged_matches(keypoints_path, pairs)
-    return write_database(out, priors, read_keypoints(keypoints_path), raw, read_verified(verified_path), groups,
-                          conf["model"])
+    return write_database(out, priors, read_keypoints(keypoints_path), raw, read_verified(verified_path), groups, model)

@@ -136,6 +136,21 @@ def _usable_poses(sub: PoseTable, metric: str) -> np.ndarray:
     return ~(non_finite | not_rotation)
 
 
+def _warn_unlabelled(gt: PoseTable, sub: PoseTable, metric: str) -> None:
+    """One warning for the submission's scenes (IMC2025: datasets) that have no labels: they are not scored,
+    by every metric alike (images of a labelled scene that are not in its labels are warned per scene)."""
+    if metric == "imc2025":
+        extra = sorted(set(sub.dataset.tolist()) - set(gt.dataset.tolist()))
+        what = "dataset(s)"
+    else:
+        extra = sorted(f"{d}/{s}" for d, s in set(zip(sub.dataset.tolist(), sub.scene.tolist()))
+                       - set(zip(gt.dataset.tolist(), gt.scene.tolist())))
+        what = "scene(s)"
+    if extra:
+        LOG.warning("%s: %d %s not in the labels %s, not scored: %s", sub.name, len(extra), what, gt.name,
+                    _first_few(extra))
+
+
 def _check_labels(gt: PoseTable, metric: str) -> None:
     """Refuse a GT pose that is not finite or not a rotation (IMC2025: except images labelled ``outliers``)."""
     non_finite, not_rotation = pose_problems(gt.R, gt.t)
@@ -204,11 +219,6 @@ def _evaluate_clusters(gt: PoseTable, sub: PoseTable, thresholds: dict[tuple[str
         if len(sub_rows) == 0 and missing is None:
             raise TableError(f"{sub.name}: dataset '{dataset}' is missing from the submission "
                              f"({len(gt_rows)} GT image(s); --allow-missing scores missing images as unregistered)")
-        sub_keys = {image_key(sub.image[r], dataset) for r in sub_rows}
-        gt_keys = {image_key(gt.image[r], dataset) for r in gt_rows}
-        if sub_keys - gt_keys:
-            raise TableError(f"{sub.name}: image {min(sub_keys - gt_keys)!r} does not belong to the GT "
-                             f"dataset '{dataset}'")
         R, t, rows = _aligned_poses(gt, sub, gt_rows, sub_rows, dataset, None, usable, missing)
         clusters = np.where(rows >= 0, sub.scene[np.maximum(rows, 0)] if len(sub) else "", imc2025.OUTLIERS)
         gt_scenes = gt.scene[gt_rows]
@@ -248,6 +258,7 @@ def evaluate(labels: TableSource, thresholds: TableSource, submission: TableSour
         raise TableError(f"{gt.name}: no labelled images")
     _check_labels(gt, metric)
     usable = _usable_poses(sub, metric)
+    _warn_unlabelled(gt, sub, metric)
     missing = _Missing() if allow_missing else None
     if metric == "imc2025":
         result = _evaluate_clusters(gt, sub, th, th_name, usable, missing)

@@ -1,9 +1,19 @@
-"""How a run stops early: a Ctrl-C and the I/O errors that end it, each told in one line."""
+"""How a run stops early: Ctrl-C, SIGTERM and the I/O errors that end it, each told in one line, and
+the exit codes of the commands.
+
+Exit codes: 0 every scene was reconstructed (or stopped where ``--stop-after`` asked); 1 an I/O error
+stopped the run (disk full, unwritable folder); 2 bad input or config (nothing was done); 3 the
+submission is complete but some scenes failed, were not finished or have no model (each named on
+stderr); 75 another run holds the work folder or the submission (try again later); 130 interrupted
+by Ctrl-C; 143 terminated by SIGTERM (what Kaggle and job schedulers send). After 1, 3, 130 and 143 a
+rerun of the same command resumes from what is cached.
+"""
 
 from __future__ import annotations
 
 import errno
 import os
+import signal
 
 # Errors of the file system, not of one scene's data: the next scene would fail the same way.
 FATAL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOTDIR, errno.EISDIR,
@@ -11,15 +21,39 @@ FATAL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPE
 _MESSAGES = {os.strerror(e): e for e in FATAL_ERRNOS}
 
 
-class Interrupted(KeyboardInterrupt):
-    """Ctrl-C during a stage of a scene (the work done so far is kept; a rerun resumes)."""
+EXIT_OK, EXIT_IO, EXIT_INPUT, EXIT_DEGRADED, EXIT_LOCKED, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 3, 75, 130, 143
 
-    def __init__(self, scene: str, stage: str) -> None:
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived (raised by the handler :func:`terminate_on_sigterm` installs)."""
+
+
+def terminate_on_sigterm() -> None:
+    """Turn SIGTERM into :class:`Terminated`, so a terminated run stops like a Ctrl-C: one line, its work
+    kept (and COLMAP's own signal handler, which prints a stack trace, is replaced)."""
+
+    def handler(signum: int, frame: object) -> None:
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM during a stage of a scene (the work done so far is kept; a rerun resumes)."""
+
+    def __init__(self, scene: str, stage: str, by: BaseException | None = None) -> None:
         super().__init__(scene, stage)
         self.scene, self.stage = scene, stage
+        self.terminated = isinstance(by, Terminated)
+
+    @property
+    def exit_code(self) -> int:
+        """143 after SIGTERM, 130 after Ctrl-C."""
+        return EXIT_TERMINATED if self.terminated else EXIT_INTERRUPTED
 
     def __str__(self) -> str:
-        return f"interrupted during {self.stage} of {self.scene}; rerun the same command to resume"
+        how = "terminated (SIGTERM)" if self.terminated else "interrupted"
+        return f"{how} during {self.stage} of {self.scene}; rerun the same command to resume"
 
 
 def fatal_io_error(exc: BaseException) -> str | None:
@@ -34,4 +68,5 @@ def fatal_io_error(exc: BaseException) -> str | None:
     if code is None:
         return None
     where = exc.filename or "(a file under the work folder)"
-    return f"{where}: {os.strerror(code)} (errno {errno.errorcode[code]})"
+    said = exc.strerror if exc.errno == code and exc.strerror and exc.strerror.startswith(os.strerror(code)) else None
+    return f"{where}: {said or os.strerror(code)} (errno {errno.errorcode[code]})"

@@ -19,10 +19,13 @@ import numpy as np
 from pipeline import match_pairs
 from pipeline.atomic import write_csv_atomic
 from pipeline.config import ConfigError, load_config
+from pipeline.failures import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_TERMINATED, Terminated, terminate_on_sigterm
 from pipeline.geometry import estimate_fundamental
 from pipeline.images import IMAGE_EXTENSIONS
 from pipeline.io.matches_h5 import read_matches
+from pipeline.locks import RunLockedError, run_lock
 from pipeline.matchers.provider import MatcherProvider
+from pipeline.paths import UnsafePathError, check_name, is_within
 from pipeline.runtime import seed_everything
 
 logger = logging.getLogger(__name__)
@@ -39,17 +42,22 @@ def read_test_csv(path: Path) -> list[dict[str, str]]:
     if not path.is_file():
         raise FmatrixInputError(f"{path}: test.csv not found (IMC2022 layout: DIR/test.csv, DIR/test_images/<batch>/)")
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
             missing = [c for c in TEST_COLUMNS if c not in (reader.fieldnames or [])]
             if missing:
                 raise FmatrixInputError(f"{path}: missing column(s) {', '.join(missing)}; expected {','.join(TEST_COLUMNS)}")
             rows = []
-            for lineno, row in enumerate(reader, start=2):
+            for row in reader:
+                lineno = reader.line_num
                 if any(not (row.get(c) or "").strip() for c in TEST_COLUMNS):
                     raise FmatrixInputError(f"{path}, line {lineno}: empty or missing value in {','.join(TEST_COLUMNS)}")
+                for c in ("batch_id", "image_1_id", "image_2_id"):  # they become folder and file names
+                    check_name(row[c].strip(), f"{path}, line {lineno}: {c}")
                 rows.append({c: row[c].strip() for c in TEST_COLUMNS})
             return rows
+    except UnsafePathError as exc:
+        raise FmatrixInputError(f"{exc}; such a row would read or write outside the data and work folders") from None
     except UnicodeDecodeError:
         raise FmatrixInputError(f"{path}: not a UTF-8 text CSV") from None
     except csv.Error as exc:
@@ -71,6 +79,8 @@ def format_fmatrix(F: np.ndarray) -> str:
 def run(data: Path, out: Path, config: dict, work: Path) -> dict[str, int]:
     """Match every test.csv pair and write the submission; return counts (pairs, with F, zero F)."""
     rows = read_test_csv(data / "test.csv")
+    if is_within(out, data):
+        raise FmatrixInputError(f"--out {out} is inside the input folder {data}, which is only read; write it elsewhere")
     seed_everything(int(config["run"]["seed"]))
     matchers = MatcherProvider(config)
     matcher = matchers.get()
@@ -110,11 +120,20 @@ def cli(argv: list[str]) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
     overrides = args.overrides + ([f"matcher.name={args.matcher}"] if args.matcher else [])
+    terminate_on_sigterm()
     try:
         config = load_config(args.config, overrides)
-        counts = run(args.data, args.out, config, args.work)
+        with run_lock(args.work, args.out):
+            counts = run(args.data, args.out, config, args.work)
     except (ConfigError, FmatrixInputError) as exc:
         logger.error("%s", exc)
-        return 2
+        return EXIT_INPUT
+    except RunLockedError as exc:
+        logger.error("%s", exc)
+        return EXIT_LOCKED
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        logger.error("%s; rerun the same command to resume", "terminated (SIGTERM)" if terminated else "interrupted")
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     logger.info("wrote %s: %d pairs, %d with F, %d zero", args.out, counts["pairs"], counts["with_F"], counts["zero_F"])
     return 0

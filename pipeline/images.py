@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,6 +20,12 @@ from pipeline.cache import file_sha1
 logger = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
+# Images above this many pixels are refused before decoding (their row gets the fallback pose): more than any
+# camera sensor sold (150 MP medium format), and a bound on what one decode costs (~540 MB as RGB).
+MAX_IMAGE_PIXELS = 180_000_000
+# EXIF focal lengths outside this range, as a share of the longest side, are ignored: COLMAP's own bounds for
+# a plausible focal length (min_focal_length_ratio / max_focal_length_ratio).
+FOCAL_RATIO_RANGE = (0.1, 10.0)
 
 
 class ImageError(ValueError):
@@ -38,7 +46,11 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise ImageError(f"{path}: image file is empty")
-    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    _check_pixel_count(path)
+    try:
+        image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # e.g. OpenCV's own pixel limit (CV_IO_MAX_IMAGE_PIXELS)
+        raise ImageError(f"{path}: cannot decode image: {str(exc).strip().splitlines()[-1]}") from None
     if image is None or image.size == 0:
         raise ImageError(f"{path}: cannot decode image (corrupt or unsupported format)")
     if image.dtype != np.uint8:  # 16-bit or float: stretch to the full 8-bit range
@@ -51,6 +63,24 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
         return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     image = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB) if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     return image
+
+
+def _check_pixel_count(path: Path) -> None:
+    """ImageError when the image header announces more than MAX_IMAGE_PIXELS (read without decoding)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PIL's decompression-bomb warning: we decide below
+            saved, PILImage.MAX_IMAGE_PIXELS = PILImage.MAX_IMAGE_PIXELS, None
+            try:
+                with PILImage.open(path) as im:
+                    width, height = im.size
+            finally:
+                PILImage.MAX_IMAGE_PIXELS = saved
+    except Exception:  # not a format PIL reads: OpenCV's decoder decides
+        return
+    if width * height > MAX_IMAGE_PIXELS:
+        raise ImageError(f"{path}: image is {width}x{height} ({width * height / 1e6:.0f} MP), above the limit of "
+                         f"{MAX_IMAGE_PIXELS / 1e6:.0f} MP; skipped (its row gets the fallback pose)")
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
@@ -95,7 +125,25 @@ def read_exif(path: str | Path, width: int, height: int) -> Exif:
         orientation = int(base.get(0x0112) or 1)
     except (TypeError, ValueError):
         orientation = 1
-    return Exif(_focal_pixels(sub, width, height), make, model, orientation)
+    try:
+        focal = _focal_pixels(sub, width, height)
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        focal = None
+    return Exif(checked_focal(focal, width, height, Path(path)), make, model, orientation)
+
+
+def checked_focal(focal: float | None, width: int, height: int, path: Path) -> float | None:
+    """``focal`` (pixels) when it is finite and within FOCAL_RATIO_RANGE of the longest side; otherwise
+    None, with a warning naming the image (a nan, negative or absurd EXIF focal must never reach COLMAP)."""
+    if focal is None:
+        return None
+    longest = float(max(width, height))
+    low, high = FOCAL_RATIO_RANGE
+    if not (math.isfinite(focal) and low * longest <= focal <= high * longest):
+        logger.warning("%s: EXIF focal length of %s px is not plausible for a %dx%d image (allowed %g-%g x the "
+                       "longest side); ignored, the default prior is used", path, f"{focal:.4g}", width, height, low, high)
+        return None
+    return float(focal)
 
 
 def _focal_pixels(sub: dict, width: int, height: int) -> float | None:
@@ -164,6 +212,8 @@ def survey_images(image_dir: Path, names: list[str], known: dict[str, ImageInfo]
                 continue
             exif = read_exif(path, w, h)
             info = ImageInfo(digest, w, h, exif.focal_px, exif.make, exif.model, exif.orientation)
+        elif info.exif_focal is not None and checked_focal(info.exif_focal, info.width, info.height, path) is None:
+            info = ImageInfo(info.sha1, info.width, info.height, None, info.make, info.model, info.orientation)
         if min(info.width, info.height) < MIN_SIDE:
             problems.append(f"{path}: image is {info.width}x{info.height}, below the minimum side of {MIN_SIDE} px; skipped")
             continue

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.images import IMAGE_EXTENSIONS, list_images
+from pipeline.paths import UnsafePathError, check_name
 
 logger = logging.getLogger(__name__)
 
@@ -102,25 +103,38 @@ def _scene_dirs(split_dir: Path, kind: str) -> list[tuple[str, str, Path]]:
     return [(d.name, s.name, s) for d in _subdirs(split_dir) for s in _subdirs(d)]
 
 
+def image_name(image_path: str) -> str:
+    """The file name an ``image_path`` / ``image`` value of a submission names (its last component)."""
+    return Path(image_path).name
+
+
 def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: Callable[[list[str]], None],
-                  encoding: str = "utf-8") -> list[list[str]]:
+                  names: dict[str, Callable[[str], str]] | None = None) -> list[list[str]]:
     """The stripped values of ``columns`` in every row of a CSV (``what`` names the file kind in errors).
 
-    ``check_header`` gets the header's columns and raises for a wrong one. A LayoutError names the
-    file (and the line) for an empty value, a file that is not UTF-8 text, a CSV syntax error, or
-    a header with no rows.
+    ``check_header`` gets the header's columns and raises for a wrong one. ``names`` maps the columns
+    that become path components (dataset, scene, image file) to the component they give; each must be
+    a plain name (:func:`pipeline.paths.check_name`: no separator, not ``..``, at most 255 bytes), so no
+    row can point outside the data or work folder. A LayoutError names the file and the line for an
+    empty value or such a name, a file that is not UTF-8 text (a byte-order mark is accepted), a CSV
+    syntax error, or a header with no rows.
     """
     try:
-        with open(path, newline="", encoding=encoding) as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             reader = csv.DictReader(fh)
             check_header(list(reader.fieldnames or []))
             rows = []
-            for lineno, rec in enumerate(reader, start=2):
+            for rec in reader:
+                lineno = reader.line_num
                 values = [(rec.get(c) or "").strip() for c in columns]
                 if not all(values):
                     raise LayoutError(f"{path}: malformed {what}: line {lineno} has an empty "
                                       f"{', '.join(columns[:-1])} or {columns[-1]}")
+                for column, component in (names or {}).items():
+                    check_name(component(values[columns.index(column)]), f"{path}: line {lineno}: {column}")
                 rows.append(values)
+    except UnsafePathError as exc:
+        raise LayoutError(f"{exc}; such a row would read or write outside the data and work folders") from None
     except UnicodeDecodeError:
         raise LayoutError(f"{path}: malformed {what}: not a UTF-8 text CSV") from None
     except csv.Error as exc:
@@ -144,7 +158,8 @@ def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
                 f"found {', '.join(columns) or 'no header'}; expected {','.join(SUBMISSION_COLUMNS)}"
             )
 
-    rows = [tuple(r) for r in read_csv_rows(path, ("image_path", "dataset", "scene"), "sample submission", check_header)]
+    rows = [tuple(r) for r in read_csv_rows(path, ("image_path", "dataset", "scene"), "sample submission", check_header,
+                                            names={"image_path": image_name, "dataset": str, "scene": str})]
     first_line: dict[tuple[str, str, str], int] = {}
     repeats = []
     for lineno, row in enumerate(rows, start=2):
@@ -255,7 +270,7 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
                 s = SceneInput(dataset, scene, _image_dir(kind, scene_dir))
                 s.problems.append(f"{scene_dir}: scene folder named in {sample.name} does not exist")
                 scenes[(dataset, scene)] = s
-            row = Row(image_path, dataset, scene, Path(image_path).name)
+            row = Row(image_path, dataset, scene, image_name(image_path))
             s.rows.append(row)
             rows.append(row)
     else:

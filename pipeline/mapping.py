@@ -1,23 +1,49 @@
 """Stage 6: sparse reconstruction with pycolmap (incremental by default, global as an option).
 
-Models are written to ``sparse/<k>/``; the one with the most registered images is the result.
+Models are written to ``sparse/<k>/``; the one with the most registered images is the result. All of
+COLMAP's work runs in a child process (:func:`pipeline.isolation.run_isolated`), stopped past the
+time limit ``run.colmap_timeout_s``; incremental mapping is asked to finish by half of it, keeping the
+models it has.
 """
 
 from __future__ import annotations
 
 import logging
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
 from pipeline import principal_point
+from pipeline.isolation import run_isolated
 from pipeline.merging import Models, merge_models, with_best
+from pipeline.paths import remove_tree
 
 logger = logging.getLogger(__name__)
 
-def _incremental_options(conf: dict, seed: int, relaxed: bool = False) -> pycolmap.IncrementalPipelineOptions:
+class _Clock:
+    """The soft time limit of one mapping: what is left of it for each incremental mapping call."""
+
+    def __init__(self, seconds: float | None) -> None:
+        self.end = None if seconds is None else time.monotonic() + seconds
+        self.limited = False
+
+    def left(self) -> int:
+        """Whole seconds left (-1: no limit; at least 1 once started, so COLMAP still returns a model)."""
+        if self.end is None:
+            return -1
+        return max(1, int(self.end - time.monotonic()))
+
+    def check(self) -> None:
+        """Note whether the limit was reached (the models may then be incomplete)."""
+        if self.end is not None and time.monotonic() >= self.end - 1:
+            self.limited = True
+
+
+def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _Clock | None = None
+                         ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions(
         min_model_size=int(conf["min_model_size"]),
         multiple_models=bool(conf["multiple_models"]),
@@ -27,6 +53,8 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False) -> pycolm
         ba_refine_principal_point=bool(conf["ba_refine_principal_point"]),
         extract_colors=False,
     )
+    if clock is not None:
+        opts.max_runtime_seconds = clock.left()
     opts.mapper.init_min_num_inliers = int(conf["init_min_num_inliers"])
     opts.mapper.abs_pose_min_num_inliers = int(conf["abs_pose_min_num_inliers"])
     opts.mapper.random_seed = seed
@@ -68,15 +96,18 @@ def model_score(models: Models) -> tuple[int, float]:
     return (models[k].num_reg_images(), -float(models[k].compute_mean_reprojection_error()))
 
 
-def _attempts(conf: dict, database: Path, image_dir: Path, work: Path) -> Models:
+def _attempts(conf: dict, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models:
     """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
     best: Models = {}
     best_score = (0, 0.0)
     for k in range(int(conf["attempts"])):
+        if k and clock.limited:
+            break
         out = work / f"attempt-{k}"
         out.mkdir()
         models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
-                                                   _incremental_options(conf, int(conf["seed"]) + k)))
+                                                   _incremental_options(conf, int(conf["seed"]) + k, clock=clock)))
+        clock.check()
         score = model_score(models)
         if k == 0 or score > best_score:
             if k:
@@ -86,7 +117,7 @@ def _attempts(conf: dict, database: Path, image_dir: Path, work: Path) -> Models
     return best
 
 
-def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, models: Models) -> Models:
+def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, models: Models, clock: _Clock) -> Models:
     """Register leftover images into the best model with relaxed pose thresholds, continuing from it.
 
     Images of the other models that connect to it are registered too (the models are merged); a model
@@ -104,8 +135,9 @@ def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, model
     out.mkdir()
     models[k].write(str(start))
     grown = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
-                                              _incremental_options(conf, int(conf["seed"]), relaxed=True),
+                                              _incremental_options(conf, int(conf["seed"]), relaxed=True, clock=clock),
                                               input_path=str(start)))
+    clock.check()
     g = best_model(grown)
     if g is None or grown[g].num_reg_images() <= models[k].num_reg_images():
         return models
@@ -115,31 +147,55 @@ def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, model
     return result
 
 
-def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
+def run(conf: dict, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
+        isolated: bool = True) -> Models:
     """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section), replacing it
-    atomically; return the models by index (0 = the most registered images).
+    atomically; return the models by index (0 = the most registered images). See :func:`run_with_info`."""
+    return run_with_info(conf, database, image_dir, out_dir, timeout, isolated)[0]
+
+
+def run_with_info(conf: dict, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
+                  isolated: bool = True) -> tuple[Models, dict]:
+    """:func:`run`, plus what happened: ``{"time_limited": bool}`` (the soft limit, half of ``timeout``
+    seconds, was reached, so the models may lack images a longer run would register).
 
     Incremental mapping runs ``attempts`` times (different seeds) and keeps the best; with
     ``merge_models``, other models that align with the best one are merged into it
     (:mod:`pipeline.merging`); then, with ``relaxed_pass``, leftover images are registered into the best model with relaxed thresholds
-    (merging the models they belong to); ``final_ba`` adds one more global bundle adjustment.
+    (merging the models they belong to); ``final_ba`` adds one more global bundle adjustment. It all
+    runs in a child process, stopped (IsolatedTimeout) past ``timeout`` seconds (``isolated=False``:
+    in this process, without the hard limit). COLMAP writes into a database it maps (it adds rigs and
+    frames), so the mapping reads a copy: ``database`` stays as its stage wrote it.
     """
+    out_dir = Path(out_dir)
+    soft = None if timeout is None else timeout / 2
+    call = (conf, Path(database), Path(image_dir), out_dir, soft)
+    if isolated:
+        info = run_isolated(_map, call, f"mapping of {database}", timeout, disk=out_dir.parent)
+    else:
+        info = _map(*call)
+    return load_models(out_dir), info
+
+
+def _map(conf: dict, database: Path, image_dir: Path, out_dir: Path, soft_limit: float | None) -> dict:
+    """The body of :func:`run_with_info`, in the child process: writes ``out_dir``, returns its info."""
+    clock = _Clock(soft_limit)
     partial = out_dir.with_name(out_dir.name + ".partial")
-    if partial.exists():
-        shutil.rmtree(partial)
+    remove_tree(partial, out_dir.parent)
     partial.mkdir(parents=True)
     scratch = partial / "scratch"
     scratch.mkdir()
+    source, database = database, Path(shutil.copy2(database, scratch / "database.db"))  # COLMAP writes into what it maps
     if conf["method"] == "incremental":
-        models = _attempts(conf, database, image_dir, scratch)
+        models = _attempts(conf, database, image_dir, scratch, clock)
         if conf["merge_models"] and len(models) > 1:
             m = conf["merge"]
             triangulation = _incremental_options(conf, int(conf["seed"]))
             triangulation.min_num_matches = int(m["min_num_matches"])
             models = merge_models(models, database, image_dir, scratch / "merge", triangulation, _ba_options(conf),
                                   int(m["min_inliers"]), float(m["max_relative_error"]), int(conf["seed"]))
-        if conf["relaxed_pass"]:
-            models = _relaxed_pass(conf, database, image_dir, scratch, models)
+        if conf["relaxed_pass"] and not clock.limited:
+            models = _relaxed_pass(conf, database, image_dir, scratch, models, clock)
     elif conf["method"] == "global":
         models = dict(pycolmap.global_mapping(str(database), str(image_dir), str(scratch), _global_options(conf)))
     else:
@@ -153,15 +209,17 @@ def run(conf: dict, database: Path, image_dir: Path, out_dir: Path) -> Models:
         for k in list(models):
             models[k], _ = principal_point.refine(models[k], ba_options, float(pp["max_sigma"]), int(pp["min_images"]))
     models = _ordered(models)
-    shutil.rmtree(scratch)
+    remove_tree(scratch, partial)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.
     for k, rec in models.items():
         (partial / str(k)).mkdir()
         rec.write(str(partial / str(k)))
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
+    remove_tree(out_dir, out_dir.parent)
     partial.rename(out_dir)
-    return models
+    if clock.limited:
+        logger.warning("mapping of %s reached its time limit (%.0f s, half of run.colmap_timeout_s): keeping the "
+                       "%d model(s) it has", source, soft_limit, len(models))
+    return {"time_limited": clock.limited}
 
 
 def _ordered(models: Models) -> Models:
@@ -170,13 +228,22 @@ def _ordered(models: Models) -> Models:
     return {i: models[k] for i, k in enumerate(order)}
 
 
+class UnreadableModelError(ValueError):
+    """A model folder under ``sparse/`` that COLMAP cannot read; the message names it."""
+
+
 def load_models(out_dir: Path) -> dict[int, pycolmap.Reconstruction]:
-    """Read the models of ``sparse/`` back from disk."""
+    """Read the models of ``sparse/`` back from disk (UnreadableModelError naming a folder that is not one)."""
     models = {}
+    out_dir = Path(out_dir)
     if out_dir.is_dir():
         for sub in sorted(out_dir.iterdir(), key=lambda p: p.name):
             if sub.is_dir() and sub.name.isdigit():
-                models[int(sub.name)] = pycolmap.Reconstruction(str(sub))
+                try:
+                    models[int(sub.name)] = pycolmap.Reconstruction(str(sub))
+                except (RuntimeError, ValueError, OSError, MemoryError) as exc:
+                    raise UnreadableModelError(f"{sub}: cannot be read as a COLMAP model ({exc}); delete {out_dir} "
+                                               "or rerun with --fresh") from None
     return models
 
 

@@ -54,13 +54,9 @@ def inside(root: str | os.PathLike, *names: str, what: str = "path") -> Path:
     return path
 
 
-def remove_tree(path: str | os.PathLike, root: str | os.PathLike, protect: Iterable[str | os.PathLike] = ()) -> None:
-    """Delete the file or folder ``path``, which must lie strictly inside ``root`` and neither contain nor
-    lie inside any ``protect`` folder; otherwise UnsafePathError and nothing is deleted. Symlinks
-    are resolved first, so a link cannot redirect the deletion; a link itself is unlinked, never followed."""
+def check_removable(path: str | os.PathLike, root: str | os.PathLike, protect: Iterable[str | os.PathLike] = ()) -> None:
+    """UnsafePathError unless :func:`remove_tree` may delete ``path`` (see there)."""
     path = Path(path)
-    if not os.path.lexists(path):
-        return
     # A link is removed itself (its target is left alone), so where the link lies is what is checked.
     target = path.parent.resolve() / path.name if path.is_symlink() else path.resolve()
     base = Path(root).resolve()
@@ -70,7 +66,46 @@ def remove_tree(path: str | os.PathLike, root: str | os.PathLike, protect: Itera
         g = Path(guarded).resolve()
         if g == target or g in target.parents or target in g.parents:
             raise UnsafePathError(f"refusing to delete {path}: it overlaps the input folder {guarded}")
+
+
+def remove_tree(path: str | os.PathLike, root: str | os.PathLike, protect: Iterable[str | os.PathLike] = ()) -> None:
+    """Delete the file or folder ``path``, which must lie strictly inside ``root`` and neither contain nor
+    lie inside any ``protect`` folder; otherwise UnsafePathError and nothing is deleted. Symlinks
+    are resolved first, so a link cannot redirect the deletion; a link itself is unlinked, never followed."""
+    path = Path(path)
+    if not os.path.lexists(path):
+        return
+    check_removable(path, root, protect)
     if path.is_symlink() or not path.is_dir():
         path.unlink()
     else:
         shutil.rmtree(path)
+
+
+# The files of an input folder a submission must never replace (labels, thresholds, sample submissions).
+INPUT_FILE_NAMES = ("sample_submission.csv", "train_labels.csv", "train_thresholds.csv", "calibration.csv", "test.csv")
+
+
+def check_roots(data: str | os.PathLike, work: str | os.PathLike, out: str | os.PathLike | None,
+                image_extensions: Iterable[str] = ()) -> None:
+    """UnsafePathError when the submission ``out`` would replace an input of the run (an image, labels,
+    thresholds, a sample submission inside ``data``), or the work folder lies in a split folder of
+    ``data`` (``train/``, ``test/``), where its folders would be read as datasets or scenes."""
+    if out is not None and is_within(out, data):
+        name = Path(out).name
+        if name in INPUT_FILE_NAMES or Path(name).suffix.lower() in tuple(image_extensions):
+            raise UnsafePathError(f"--out {out} would replace an input of the run ({name} inside the input folder "
+                                  f"{data}, which is only read); write the submission elsewhere")
+    for split in ("train", "test"):
+        if is_within(work, Path(data) / split):
+            raise UnsafePathError(f"--work {work} lies inside {Path(data) / split}, where its folders would be read as "
+                                  "scenes; use a work folder outside it")
+
+
+def protected(data: str | os.PathLike, work: str | os.PathLike, image_dirs: Iterable[str | os.PathLike]) -> list[Path]:
+    """The folders no deletion may touch: the whole input folder, or, when the work folder lies inside
+    it, the parts of it the run reads (its split folders and image folders)."""
+    data = Path(data)
+    if not is_within(work, data):
+        return [data]
+    return [data / s for s in ("train", "test") if (data / s).is_dir()] + [Path(d) for d in image_dirs]

@@ -41,8 +41,10 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import errno
 import logging
 import os
+import shutil
 import tempfile
 import time
 from collections import deque
@@ -186,6 +188,19 @@ def _options(ray_conf: dict | None) -> dict:
     return conf
 
 
+RAY_MIN_FREE_BYTES = 512 << 20  # a local Ray instance writes its session (sockets, logs) under its temp folder
+
+
+def _check_temp_space() -> None:
+    """ENOSPC naming Ray's temp folder when it has too little free space: Ray would otherwise wait ~30 s and
+    fail with a port time-out that does not say why."""
+    folder = Path(os.environ.get("RAY_TMPDIR") or tempfile.gettempdir())
+    free = shutil.disk_usage(folder).free
+    if free < RAY_MIN_FREE_BYTES:
+        raise OSError(errno.ENOSPC, f"{os.strerror(errno.ENOSPC)}: Ray's temp folder has {free >> 20} MB free, it needs "
+                      f"{RAY_MIN_FREE_BYTES >> 20} MB (set RAY_TMPDIR to a folder with room)", str(folder))
+
+
 def connect(conf: dict) -> None:
     """Join the cluster at ``address``, or start a local instance sized to this machine."""
     if ray.is_initialized():
@@ -200,6 +215,7 @@ def connect(conf: dict) -> None:
         if need > cpus:
             raise ValueError(f"run.ray: {conf['num_workers']} workers x {conf['cpus_per_worker']} CPUs need {need:g} CPUs, "
                              f"this machine has {cpus} (set run.ray.address to use a cluster)")
+        _check_temp_space()
         logger.info("ray: starting a local instance with %d CPUs", cpus)
         ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
         _SESSION.started = True

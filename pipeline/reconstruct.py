@@ -17,7 +17,6 @@ import contextlib
 import functools
 import json
 import logging
-import shutil
 import time
 import traceback
 from collections.abc import Callable, Iterator
@@ -31,11 +30,13 @@ from pipeline.cameras import CameraPrior, camera_groups, camera_priors
 from pipeline.config import save_config
 from pipeline.failures import Interrupted, fatal_io_error
 from pipeline.geometry import Pose
-from pipeline.images import ImageInfo, read_survey, survey_images, write_survey
+from pipeline.images import IMAGE_EXTENSIONS, ImageInfo, read_survey, survey_images, write_survey
 from pipeline.io.pairs_file import Pair, read_pairs
 from pipeline.layout import DataLayout, SceneInput, detect_layout
+from pipeline.locks import run_lock
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
+from pipeline.paths import check_removable, check_roots, inside, protected, remove_tree
 from pipeline.runtime import seed_everything, set_colmap_log_level
 from pipeline.submission import read_previous_submission, write_submission
 from pipeline.summary import STAGES, RunSummary, SceneResult
@@ -131,14 +132,22 @@ def _collect_verified(s: SceneRun, out: Path, result: SceneResult) -> None:
     result.pairs_verified = int(done_info(out)["verified"])  # what verification.run recorded
 
 
+def _timeout(s: SceneRun) -> float | None:
+    """The time limit of one COLMAP call (``run.colmap_timeout_s``)."""
+    value = s.config["run"]["colmap_timeout_s"]
+    return None if value is None else float(value)
+
+
 def _compute_mapping(s: SceneRun, out: Path) -> dict:
     if not done_info(s.paths["verification"])["verified"]:
         out.mkdir()
         return {"models": {}}
-    models = mapping.run(s.config["mapping"], s.paths["database"], s.scene.image_dir, out)
+    models, mapped = mapping.run_with_info(s.config["mapping"], s.paths["database"], s.scene.image_dir, out, _timeout(s))
     info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values()))}
-    if s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups):
+    if s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups) and not mapped["time_limited"]:
         info["fallback"] = _check_grouping(s, out, models)
+    if mapped["time_limited"]:
+        info["complete"] = False  # the models are used now; the next run maps the scene again
     return info
 
 
@@ -148,19 +157,22 @@ def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
     times the per-image one (cameras wrongly shared: e.g. two lenses of one image size without EXIF)."""
     alt_db, alt_out = s.work / "database-per-image.db", s.work / "sparse-per-image"
     per_image = camera_groups(s.infos, "per_image")[0]
-    database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs, alt_db)
-    alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out)
+    try:
+        database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs,
+                     alt_db, _timeout(s))
+        alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out, _timeout(s))
+    finally:
+        remove_tree(alt_db, s.work)
     (n_grouped, neg_grouped), (n_alt, neg_alt) = mapping.model_score(models), mapping.model_score(alt)
     ratio = float(s.config["cameras"]["fallback_error_ratio"])
     keep = n_alt > n_grouped or (n_alt == n_grouped and -neg_grouped > ratio * -neg_alt)
     logger.info("%s: grouped cameras: %d images at %.3f px; per-image cameras: %d images at %.3f px: kept %s",
                 s.scene.key, n_grouped, -neg_grouped, n_alt, -neg_alt, "per-image" if keep else "grouped")
     if keep:
-        shutil.rmtree(out)
+        remove_tree(out, s.work)
         alt_out.rename(out)
     else:
-        shutil.rmtree(alt_out)
-    alt_db.unlink()
+        remove_tree(alt_out, s.work)
     return {"grouped": [n_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, round(-neg_alt, 4)],
             "kept": "per_image" if keep else "grouped"}
 
@@ -199,7 +211,7 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("database", lambda s: s.work / "database.db",
           lambda s: [s.config["cameras"], {n: asdict(p) for n, p in s.priors.items()}, s.groups],
           lambda s, out: database.run(s.config["cameras"], s.priors, s.groups, s.paths["keypoints"],
-                                      s.paths["verification"], s.pairs, out),
+                                      s.paths["verification"], s.pairs, out, _timeout(s)),
           _nothing),
     Stage("mapping", lambda s: s.work / "sparse", lambda s: s.config["mapping"], _compute_mapping, _collect_models),
 )
@@ -245,8 +257,8 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     try:
         with _timed(result, "images"):
             _survey(s, result)
-    except KeyboardInterrupt:
-        raise Interrupted(scene.key, "images") from None
+    except KeyboardInterrupt as exc:
+        raise Interrupted(scene.key, "images", exc) from None
     if len(s.names) < 2:
         msg = f"{scene.image_dir}: {len(s.names)} usable image(s); at least 2 are needed to reconstruct"
         result.problems.append(msg)
@@ -269,8 +281,8 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
                 result.files[stage.name] = out.name
                 _write_manifest(s, result)
                 stage.collect(s, out, result)
-        except KeyboardInterrupt:
-            raise Interrupted(scene.key, stage.name) from None
+        except KeyboardInterrupt as exc:
+            raise Interrupted(scene.key, stage.name, exc) from None
         if stop_after == stage.name:
             break
     return result
@@ -313,38 +325,50 @@ def run(
     (e.g. a time budget that lowers resolution or pair counts for late scenes). The registered rows of
     an existing submission at ``out`` are kept for every scene this run does not finish (interrupted,
     failed, or stopped early), so a rerun never leaves fewer results than it started from; ``fresh``
-    ignores them and clears each scene's cached stages first.
+    clears each scene's cached stages before the scene is redone (its rows are replaced once it is).
+    The run holds the locks of ``work`` and ``out`` (:mod:`pipeline.locks`) throughout.
     """
     t0 = time.perf_counter()
-    work, out = Path(work), Path(out)
-    layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
-    logger.info("found %s", layout.describe())
-    if scenes and out.is_file() and layout.sample_submission is None:
-        layout.rows = layout.all_rows  # the other scenes' rows of --out stay as they are
-    matchers = start_run(config, work)
-    poses: dict[tuple[str, str, str], Pose] = {} if fresh else read_previous_submission(out, layout.rows)
-    if poses:
-        logger.info("%s: keeping its %d registered row(s) until their scenes are redone (--fresh to start over)",
-                    out, len(poses))
-    write_submission(out, layout.rows, poses)
-    if _parallel_scenes(config, layout, plan, stop_after):
-        results = _run_scenes_on_ray(layout, work, config, matchers, poses, out, fresh)
-    else:
-        results = _run_scenes_in_order(layout, work, config, matchers, poses, out, fresh, stop_after, plan, t0)
-    summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
-                         time.perf_counter() - t0, layout.split)
-    write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
+    work, out, data = Path(work), Path(out), Path(data)
+    with contextlib.ExitStack() as held:
+        held.enter_context(run_lock(work))
+        layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
+        logger.info("found %s", layout.describe())
+        check_roots(data, work, out, IMAGE_EXTENSIONS)
+        guarded = protected(data, work, [s.image_dir for s in layout.scenes])
+        for scene in layout.scenes:  # every scene's work folder stays under --work, checked before any work
+            folder = scene_work_dir(work, scene)
+            if fresh:
+                check_removable(folder, work, guarded)
+        held.enter_context(run_lock(work, out))  # the submission's lock, once --out is known to be safe
+        if scenes and out.is_file() and layout.sample_submission is None:
+            layout.rows = layout.all_rows  # the other scenes' rows of --out stay as they are
+        matchers = start_run(config, work)
+        # Kept until each scene is redone (with fresh too): a killed rerun never leaves fewer rows than before.
+        poses: dict[tuple[str, str, str], Pose] = read_previous_submission(out, layout.rows)
+        if poses:
+            logger.info("%s: keeping its %d registered row(s) until their scenes are redone", out, len(poses))
+        write_submission(out, layout.rows, poses)
+        if _parallel_scenes(config, layout, plan, stop_after):
+            results = _run_scenes_on_ray(layout, work, config, matchers, poses, out, fresh, guarded)
+        else:
+            results = _run_scenes_in_order(layout, work, config, matchers, poses, out, fresh, stop_after, plan, t0,
+                                           guarded)
+        summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
+                             time.perf_counter() - t0, layout.split)
+        write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 
 
 def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
                          poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool, stop_after: str | None,
-                         plan: Callable[[SceneInput, dict, float], dict] | None, t0: float) -> list[SceneResult]:
+                         plan: Callable[[SceneInput, dict, float], dict] | None, t0: float, guarded: list[Path]
+                         ) -> list[SceneResult]:
     """Every scene, one after another; the submission is rewritten after each scene."""
     results = []
     for scene in layout.scenes:
         logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
-        scene_work = _scene_work(work, scene, fresh)
+        scene_work = _scene_work(work, scene, fresh, guarded)
         scene_config = plan(scene, config, time.perf_counter() - t0) if plan else config
         try:
             res = reconstruct_scene(scene, scene_work, scene_config, matchers, stop_after)
@@ -363,11 +387,17 @@ def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers:
     return results
 
 
-def _scene_work(work: Path, scene: SceneInput, fresh: bool) -> Path:
-    """The scene's work folder ``work/<dataset>/<scene>``, emptied first with ``fresh``."""
-    scene_work = work / scene.dataset / scene.scene
-    if fresh and scene_work.is_dir():
-        shutil.rmtree(scene_work)
+def scene_work_dir(work: Path, scene: SceneInput) -> Path:
+    """The scene's work folder ``work/<dataset>/<scene>``; UnsafePathError when it would lie outside ``work``."""
+    return inside(work, scene.dataset, scene.scene, what=f"the work folder of scene {scene.key}")
+
+
+def _scene_work(work: Path, scene: SceneInput, fresh: bool, guarded: list[Path]) -> Path:
+    """The scene's work folder, emptied first with ``fresh`` (never anything outside ``work``, nor the
+    ``guarded`` input folders)."""
+    scene_work = scene_work_dir(work, scene)
+    if fresh:
+        remove_tree(scene_work, work, protect=guarded)
     return scene_work
 
 
@@ -378,14 +408,15 @@ def _parallel_scenes(config: dict, layout: DataLayout, plan: Callable | None, st
 
 
 def _run_scenes_on_ray(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
-                       poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool) -> list[SceneResult]:
+                       poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool, guarded: list[Path]
+                       ) -> list[SceneResult]:
     """Every scene's matching on the driver (through the matching actors), then the later stages as Ray
     tasks; the submission is rewritten after each task. Results in layout order."""
     from pipeline import ray_scenes  # imports ray: only when asked for
 
     jobs = []
     for scene in layout.scenes:
-        scene_work = _scene_work(work, scene, fresh)
+        scene_work = _scene_work(work, scene, fresh, guarded)
         logger.info("scene %s: %d image(s), matching", scene.key, len(scene.names))
         try:
             reconstruct_scene(scene, scene_work, config, matchers, stop_after="matches")

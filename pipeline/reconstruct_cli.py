@@ -8,10 +8,24 @@ from pathlib import Path
 
 from pipeline.config import MATCHERS, ConfigError, load_config
 from pipeline.evaluate import evaluate
-from pipeline.failures import Interrupted, fatal_io_error
+from pipeline.failures import (
+    EXIT_DEGRADED,
+    EXIT_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_IO,
+    EXIT_LOCKED,
+    EXIT_OK,
+    EXIT_TERMINATED,
+    Interrupted,
+    Terminated,
+    fatal_io_error,
+    terminate_on_sigterm,
+)
 from pipeline.imc2025.run import Imc2025Summary, report, run_imc2025
 from pipeline.layout import LayoutError, imc2025_split
+from pipeline.locks import RunLockedError, run_lock
 from pipeline.matchers.provider import WeightsError
+from pipeline.paths import UnsafePathError
 from pipeline.reconstruct import run
 from pipeline.summary import STAGES, RunSummary
 from pipeline.synth import make_scene
@@ -38,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
     p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
     p.add_argument("--fresh", action="store_true",
-                   help="start over: recompute every stage and do not keep rows of an existing --out submission")
+                   help="start over: recompute every stage of each scene (an existing --out keeps its rows until "
+                        "their scene is redone)")
     return p
 
 
@@ -61,53 +76,68 @@ def score_against_labels(data: Path, split: str | None, submission: Path) -> dic
 
 
 def cli(argv: list[str]) -> int:
-    """Run, print the per-scene summary (and scores on labelled data)."""
+    """Run, print the per-scene summary (and scores on labelled data); the exit code follows
+    :mod:`pipeline.failures` (0 done, 3 some scenes degraded, 2 bad input, 1 I/O, 75 busy, 130 / 143 stopped)."""
     args = build_parser().parse_args(argv)
     overrides = list(args.overrides)
     if args.matcher:
         overrides.append(f"matcher.name={args.matcher}")
+    terminate_on_sigterm()
     try:
         config = load_config(args.config, overrides)
         if args.work.exists() and not args.work.is_dir():
             logger.error("--work %s: is a file, not a folder", args.work)
-            return 1
-        data = args.data if args.data is not None else default_data(args.work)
-        if imc2025_split(data, args.split):
-            summary: RunSummary | Imc2025Summary = run_imc2025(data, args.out, config, args.work, args.scenes, args.split,
-                                                              args.stop_after, fresh=args.fresh)
-        else:
-            summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after, fresh=args.fresh)
-    except (ConfigError, LayoutError, WeightsError) as exc:
+            return EXIT_IO
+        with run_lock(args.work):  # run() takes the submission's lock once --out is checked
+            data = args.data if args.data is not None else default_data(args.work)
+            if imc2025_split(data, args.split):
+                summary: RunSummary | Imc2025Summary = run_imc2025(data, args.out, config, args.work, args.scenes,
+                                                                  args.split, args.stop_after, fresh=args.fresh)
+            else:
+                summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after,
+                              fresh=args.fresh)
+    except (ConfigError, LayoutError, WeightsError, UnsafePathError) as exc:
         logger.error("%s", exc)
-        return 2
+        return EXIT_INPUT
+    except RunLockedError as exc:
+        logger.error("%s", exc)
+        return EXIT_LOCKED
     except Interrupted as exc:
         logger.error("%s", exc)
-        return 130
-    except KeyboardInterrupt:
-        logger.error("interrupted; rerun the same command to resume")
-        return 130
+        return exc.exit_code
+    except KeyboardInterrupt as exc:
+        logger.error("%s; rerun the same command to resume",
+                     "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted")
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
     except OSError as exc:
         message = fatal_io_error(exc)
         if message is None:
             raise
         logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, args.out, args.work)
-        return 1
+        return EXIT_IO
     if isinstance(summary, Imc2025Summary):
         print(report(summary, data))
-        return 0
-    print(summary.table())
-    if summary.matcher_fallback:
-        print(f"\nNOTE: {summary.matcher_fallback}")
-    if args.stop_after is None:
-        try:
-            scores = score_against_labels(data, summary.split, args.out)
-        except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
-            logger.warning("could not score against the train labels: %s", exc)
-            scores = None
-        if scores:
-            ran = {s.key for s in summary.scenes}
-            print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
-            for key in sorted(ran & set(scores["imc2023"]["scenes"])):
-                print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
-    print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
-    return 0
+    else:
+        print(summary.table())
+        if summary.matcher_fallback:
+            print(f"\nNOTE: {summary.matcher_fallback}")
+        if args.stop_after is None:
+            try:
+                scores = score_against_labels(data, summary.split, args.out)
+            except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
+                logger.warning("could not score against the train labels: %s", exc)
+                scores = None
+            if scores:
+                ran = {s.key for s in summary.scenes}
+                print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
+                for key in sorted(ran & set(scores["imc2023"]["scenes"])):
+                    print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
+        print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
+    degraded = [] if args.stop_after else summary.degraded()
+    for line in degraded:
+        logger.error("degraded: %s", line)
+    if degraded:
+        logger.error("the submission %s has every row, but %d scene(s) above are not this run's reconstruction "
+                     "(exit %d)", args.out, len(degraded), EXIT_DEGRADED)
+        return EXIT_DEGRADED
+    return EXIT_OK

@@ -59,7 +59,7 @@ def earlier_records(path: str | Path) -> list[dict[str, str]]:
     if not path.is_file():
         return []
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             return list(csv.DictReader(fh))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)

@@ -36,6 +36,17 @@ class SceneResult:
         """The result of a scene whose run raised ``exc``."""
         return cls(key, images=images, problems=list(problems), error=f"{type(exc).__name__}: {exc}")
 
+    def degraded(self) -> str | None:
+        """Why this scene's rows are not a reconstruction of it (None when they are)."""
+        if self.error:
+            return f"{self.key}: failed ({self.error})"
+        if "mapping" not in self.status:
+            why = "; ".join(self.problems[:2]) or "stopped before mapping"
+            return f"{self.key}: not reconstructed ({why})"
+        if self.best_model is None:
+            return f"{self.key}: no model could be reconstructed"
+        return None
+
     def to_json(self) -> dict:
         """A JSON-serialisable summary (without the poses)."""
         d = asdict(self)
@@ -54,6 +65,11 @@ class RunSummary:
     scenes: list[SceneResult]
     total_time: float = 0.0
     split: str | None = None
+
+    def degraded(self) -> list[str]:
+        """One line per scene whose rows are not this run's reconstruction: it failed, was not finished,
+        or produced no model (its images get earlier or fallback poses)."""
+        return [line for s in self.scenes if (line := s.degraded())]
 
     def to_json(self) -> dict:
         """A JSON-serialisable form for ``summary.json``."""

@@ -37,7 +37,9 @@ def test_every_key_is_settable_with_set() -> None:
     ("verification.threshold_px=abc", r"verification.threshold_px='abc': must be a number >= 1e-06"),
     ("verification.threshold_px=-1", r"verification.threshold_px=-1.0: must be a number >= 1e-06"),
     ("verification=3", r"verification.*is a section of keys"),
-    ("matcher.sift.max_keypoints=-5", r"matcher.sift.max_keypoints=-5: must be an integer >= 1"),
+    ("matcher.sift.max_keypoints=-5", r"matcher.sift.max_keypoints=-5: must be an integer in \[1, 10000000\]"),
+        ("matcher.sift.max_keypoints=100000000000000000000", r"must be an integer in \[1, 10000000\]"),
+        ("mapping.num_threads=100000000000000000000", r"mapping.num_threads=.*: must be an integer in \[-1, 1024\]"),
     ("matcher.sift.max_keypoints=1.5", r"must be an integer"),
     ("mapping.multiple_models=maybe", r"mapping.multiple_models='maybe': must be true or false"),
     ("matcher.name=orb", r"matcher.name='orb': must be one of topicfm, sift"),
@@ -87,10 +89,13 @@ class Tracked(dict):
 
 
 @pytest.mark.slow
-def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path) -> None:
+def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path, monkeypatch) -> None:
+    from pipeline import database, mapping
     from pipeline.reconstruct import run
     from pipeline.synth import make_scene
 
+    for module in (database, mapping):  # COLMAP's calls in this process, so that their reads are recorded too
+        monkeypatch.setattr(module, "run_isolated", lambda fn, args, *rest, **options: fn(*args))
     make_scene(tmp_path / "data", n_images=6, seed=0, size=(320, 240))
     recorder = Recorder()
     config = load_config(None, ["matcher.name=sift", "mapping.num_threads=1", "pairs.strategies=[retrieval,prematch]",

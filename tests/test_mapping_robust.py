@@ -180,7 +180,8 @@ def test_a_failed_merge_keeps_the_models(verified_scene: Path, tmp_path: Path, m
     def failing(*args, **kwargs):
         raise RuntimeError("Check failed: triangulation")
 
-    monkeypatch.setattr(merging.pycolmap, "triangulate_points", failing)
-    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m")
+    monkeypatch.setattr(merging.pycolmap, "triangulate_points", failing)  # in this process: not isolated
+    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m",
+                         isolated=False)
     assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
     assert all(isinstance(m, pycolmap.Reconstruction) for m in models.values())

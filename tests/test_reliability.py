@@ -21,26 +21,13 @@ from pipeline.cli import main
 from pipeline.config import load_config
 from pipeline.reconstruct import run
 from pipeline.synth import make_scene
+from tests.cli_helpers import REPO, cli, copy_data, registered_rows, scene_images
 
-REPO = Path(__file__).resolve().parents[1]
 FAST = ["matcher.name=sift", "matcher.sift.max_keypoints=2000", "matcher.sift.max_size=640", "mapping.num_threads=1"]
 
 
 def fast_config(*more: str) -> dict:
     return load_config(None, FAST + list(more))
-
-
-def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """``python -m pipeline ...`` in a subprocess (so stderr shows exactly what a user sees)."""
-    return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO)})
-
-
-def registered_rows(path: Path) -> dict[str, str]:
-    """image_path -> pose text of every row that is not the identity fallback."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        return {r["image_path"]: r["rotation_matrix"] + r["translation_vector"] for r in csv.DictReader(fh)
-                if r["rotation_matrix"] != "1.0;0.0;0.0;0.0;1.0;0.0;0.0;0.0;1.0"}
 
 
 @pytest.fixture(scope="module")
@@ -51,23 +38,13 @@ def scene8(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def copy_data(scene8: Path, tmp_path: Path) -> Path:
-    root = tmp_path / "data"
-    shutil.copytree(scene8, root)
-    return root
-
-
-def image_dir(root: Path) -> Path:
-    return root / "train" / "synthetic" / "box-scene" / "images"
-
-
 @pytest.mark.slow
 def test_any_file_name_works_in_every_stage(scene8: Path, tmp_path: Path) -> None:
     folder = tmp_path / "photos"
     folder.mkdir()
     odd = ["café 0005 ü ñ.png", "#1, first.png", "a%20b.png", "x y z.png", "中文 名.png", "semi;colon.png",
            "quote'd.png", "plain.png"]
-    for src, name in zip(sorted(image_dir(scene8).glob("*.png")), odd):
+    for src, name in zip(sorted(scene_images(scene8).glob("*.png")), odd):
         shutil.copy(src, folder / name)
     out = tmp_path / "sub.csv"
     summary = run(folder, out, fast_config(), tmp_path / "work")
@@ -137,7 +114,7 @@ def test_a_replaced_image_rematches_exactly_its_pairs(scene8: Path, tmp_path: Pa
     out, work = tmp_path / "sub.csv", tmp_path / "work"
     first = run(root, out, fast_config(), work).scenes[0]
     assert first.registered == 8
-    images = sorted(image_dir(root).glob("*.png"))
+    images = sorted(scene_images(root).glob("*.png"))
     a, b = cv2.imread(str(images[2])), cv2.imread(str(images[5]))
     cv2.imwrite(str(images[2]), b)  # same name, same size, other content: the two views swap
     cv2.imwrite(str(images[5]), a)
@@ -153,7 +130,7 @@ def test_a_resized_image_recomputes_everything_after_it(scene8: Path, tmp_path: 
     root = copy_data(scene8, tmp_path)
     out, work = tmp_path / "sub.csv", tmp_path / "work"
     run(root, out, fast_config(), work)
-    path = sorted(image_dir(root).glob("*.png"))[3]
+    path = sorted(scene_images(root).glob("*.png"))[3]
     image = cv2.imread(str(path))
     cv2.imwrite(str(path), cv2.resize(image, (480, 360), interpolation=cv2.INTER_LINEAR))
     second = run(root, out, fast_config(), work).scenes[0]
@@ -205,13 +182,13 @@ def test_a_failing_scene_keeps_its_earlier_rows(scene8: Path, tmp_path: Path) ->
     out, work = tmp_path / "sub.csv", tmp_path / "work"
     run(root, out, fast_config(), work)
     before = registered_rows(out)
-    for path in image_dir(root).glob("*.png"):  # every image now unreadable: the scene cannot finish
+    for path in scene_images(root).glob("*.png"):  # every image now unreadable: the scene cannot finish
         path.write_bytes(b"not an image")
     summary = run(root, out, fast_config(), work)
     assert summary.scenes[0].kept_previous == 8
     assert registered_rows(out) == before
-    fresh = run(root, out, fast_config(), work, fresh=True)
-    assert fresh.scenes[0].kept_previous == 0 and registered_rows(out) == {}
+    fresh = run(root, out, fast_config(), work, fresh=True)  # stages recomputed, rows kept until the scene is redone
+    assert fresh.scenes[0].kept_previous == 8 and registered_rows(out) == before
 
 
 def test_work_is_a_file_and_unwritable_out_are_one_line(scene8: Path, tmp_path: Path) -> None:
@@ -251,7 +228,7 @@ def test_a_full_disk_is_one_line_exit_1_no_segfault_and_no_lost_rows(where: str,
     proc = cli(*args)
     assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
     assert "Traceback" not in proc.stderr and "No space left on device" in proc.stderr
-    assert not [p for p in disk.rglob(".*") if p.is_file()]  # no temporary files left behind
+    assert not [p for p in disk.rglob(".*") if p.is_file() and not p.name.endswith(".lock")]  # no temporaries left (locks stay)
 
 
 def test_read_only_out_folder_is_one_line(scene8: Path, tmp_path: Path, mounts) -> None:
@@ -270,7 +247,7 @@ def test_duplicate_sample_rows_tiny_images_and_exif_orientation_are_reported(sce
     from PIL import Image
 
     root = copy_data(scene8, tmp_path)
-    folder = image_dir(root)
+    folder = scene_images(root)
     Image.fromarray(np.zeros((1, 1, 3), np.uint8)).save(folder / "tiny.png")
     first = sorted(folder.glob("0*.png"))[0]
     rotated = Image.open(first)
@@ -333,7 +310,7 @@ def test_pairs_that_failed_to_match_are_retried_by_the_next_run(scene8: Path, tm
     from pipeline.images import ImageError, read_image
 
     root = copy_data(scene8, tmp_path)
-    broken = sorted(image_dir(root).glob("*.png"))[3].name
+    broken = sorted(scene_images(root).glob("*.png"))[3].name
 
     def flaky(path, grayscale=False):
         if Path(path).name == broken:

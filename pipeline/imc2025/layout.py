@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.images import list_images
-from pipeline.layout import LayoutError, Row, SceneInput, imc2025_split, read_csv_rows
+from pipeline.layout import LayoutError, Row, SceneInput, image_name, imc2025_split, read_csv_rows
 from pipeline.metrics.imc2025 import SUBMISSION_COLUMNS
 
 logger = logging.getLogger(__name__)
@@ -35,7 +35,7 @@ class Imc2025Row:
     @property
     def name(self) -> str:
         """The file name inside the dataset folder."""
-        return Path(self.image).name
+        return image_name(self.image)
 
 
 @dataclass
@@ -91,7 +91,8 @@ def read_imc2025_sample(path: Path) -> list[Imc2025Row]:
                               f"expected {','.join(IMC2025_COLUMNS)}")
 
     rows = [Imc2025Row(*values) for values in
-            read_csv_rows(path, REQUIRED_COLUMNS, "IMC2025 sample submission", check_header, encoding="utf-8-sig")]
+            read_csv_rows(path, REQUIRED_COLUMNS, "IMC2025 sample submission", check_header,
+                          names={"dataset": str, "image": image_name})]
     seen: set[tuple[str, str]] = set()
     repeats = []
     for r in rows:

@@ -17,6 +17,7 @@ failed) keeps the clustered rows an earlier submission at ``out`` had for it, un
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -32,13 +33,15 @@ from pipeline.config import deep_merge
 from pipeline.evaluate import evaluate
 from pipeline.failures import fatal_io_error
 from pipeline.geometry import Pose
-from pipeline.images import read_survey
+from pipeline.images import IMAGE_EXTENSIONS, read_survey
 from pipeline.imc2025.cluster import OUTLIERS, Clustering, cluster_models, graph_components
 from pipeline.imc2025.layout import DatasetInput, Imc2025Layout, detect_imc2025
 from pipeline.imc2025.submission import Assigned, read_previous_imc2025, write_imc2025_submission
 from pipeline.io.verified_h5 import read_inlier_counts
+from pipeline.locks import run_lock
 from pipeline.mapping import load_models, poses_by_name
 from pipeline.matchers.provider import MatcherProvider
+from pipeline.paths import check_removable, check_roots, inside, protected, remove_tree
 from pipeline.reconstruct import reconstruct_scene, start_run
 from pipeline.summary import STAGES, SceneResult
 
@@ -63,6 +66,14 @@ class DatasetResult:
         """Every problem its scene runs reported, once each."""
         return list(dict.fromkeys(p for s in self.scenes for p in s.problems))
 
+    def degraded(self) -> str | None:
+        """Why this dataset's rows are not a clustering of it (None when they are)."""
+        if self.error:
+            return f"{self.dataset}: failed ({self.error})"
+        if self.clustering is None:
+            return f"{self.dataset}: not clustered ({'; '.join(self.problems[:2]) or 'stopped early'})"
+        return None
+
     def to_json(self) -> dict:
         """A JSON-serialisable summary (without poses)."""
         c = self.clustering
@@ -83,6 +94,10 @@ class Imc2025Summary:
     submission: str
     datasets: list[DatasetResult]
     total_time: float = 0.0
+
+    def degraded(self) -> list[str]:
+        """One line per dataset whose rows are not this run's clustering of it."""
+        return [line for d in self.datasets if (line := d.degraded())]
 
     def to_json(self) -> dict:
         """A JSON-serialisable form for ``summary.json``."""
@@ -201,39 +216,48 @@ def run_imc2025(data: str | Path, out: str | Path, config: dict, work: str | Pat
     each dataset's cached stages first.
     """
     t0 = time.perf_counter()
-    work, out = Path(work), Path(out)
-    layout: Imc2025Layout = detect_imc2025(data, split, datasets)
-    logger.info("found %s", layout.describe())
-    matchers = start_run(config, work)
-    assigned: Assigned = {} if fresh else read_previous_imc2025(out, layout.rows)
-    if assigned:
-        logger.info("%s: keeping its %d clustered row(s) until their datasets are redone (--fresh to start over)",
-                    out, len(assigned))
-    write_imc2025_submission(out, layout.rows, assigned)
-    results = []
-    for data_in in tqdm(layout.datasets, desc="datasets", unit="dataset", leave=False):
-        logger.info("dataset %s: %d image(s)", data_in.dataset, len(data_in.names))
-        dataset_work = work / data_in.dataset
-        if fresh and dataset_work.is_dir():
-            shutil.rmtree(dataset_work)
-        try:
-            res = reconstruct_dataset(data_in, dataset_work, config, matchers, stop_after)
-        except Exception as exc:  # one broken dataset must not cost the others their rows
-            if fatal_io_error(exc):
-                raise
-            logger.error("dataset %s failed: %s", data_in.dataset, exc)
-            logger.debug("%s", traceback.format_exc())
-            res = DatasetResult(data_in.dataset, len(data_in.names), error=f"{type(exc).__name__}: {exc}")
-        _merge(assigned, data_in, res)
-        results.append(res)
+    work, out, data = Path(work), Path(out), Path(data)
+    with contextlib.ExitStack() as held:
+        held.enter_context(run_lock(work))
+        layout: Imc2025Layout = detect_imc2025(data, split, datasets)
+        logger.info("found %s", layout.describe())
+        check_roots(data, work, out, IMAGE_EXTENSIONS)
+        folders = {d.dataset: inside(work, d.dataset, what=f"the work folder of dataset {d.dataset}")
+                   for d in layout.datasets}
+        guarded = protected(data, work, [d.image_dir for d in layout.datasets])
+        for folder in folders.values() if fresh else ():
+            check_removable(folder, work, guarded)
+        held.enter_context(run_lock(work, out))  # the submission's lock, once --out is known to be safe
+        matchers = start_run(config, work)
+        # Kept until each dataset is redone (with fresh too): a killed rerun never leaves fewer rows than before.
+        assigned: Assigned = read_previous_imc2025(out, layout.rows)
+        if assigned:
+            logger.info("%s: keeping its %d clustered row(s) until their datasets are redone", out, len(assigned))
         write_imc2025_submission(out, layout.rows, assigned)
-        if res.clustering is not None:
-            logger.info("dataset %s: %d image(s) -> %d cluster(s) (%s), %d outlier(s) (%.1fs)", res.dataset, res.images,
-                        len(res.clustering.clusters), ", ".join(map(str, res.clustering.sizes())) or "none",
-                        len(res.clustering.outliers), res.time)
-    summary = Imc2025Summary(layout.describe(), layout.split, matchers.name, matchers.fallback, str(out), results,
-                             time.perf_counter() - t0)
-    write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
+        results = []
+        for data_in in tqdm(layout.datasets, desc="datasets", unit="dataset", leave=False):
+            logger.info("dataset %s: %d image(s)", data_in.dataset, len(data_in.names))
+            dataset_work = folders[data_in.dataset]
+            if fresh:
+                remove_tree(dataset_work, work, protect=guarded)
+            try:
+                res = reconstruct_dataset(data_in, dataset_work, config, matchers, stop_after)
+            except Exception as exc:  # one broken dataset must not cost the others their rows
+                if fatal_io_error(exc):
+                    raise
+                logger.error("dataset %s failed: %s", data_in.dataset, exc)
+                logger.debug("%s", traceback.format_exc())
+                res = DatasetResult(data_in.dataset, len(data_in.names), error=f"{type(exc).__name__}: {exc}")
+            _merge(assigned, data_in, res)
+            results.append(res)
+            write_imc2025_submission(out, layout.rows, assigned)
+            if res.clustering is not None:
+                logger.info("dataset %s: %d image(s) -> %d cluster(s) (%s), %d outlier(s) (%.1fs)", res.dataset,
+                            res.images, len(res.clustering.clusters), ", ".join(map(str, res.clustering.sizes())) or "none",
+                            len(res.clustering.outliers), res.time)
+        summary = Imc2025Summary(layout.describe(), layout.split, matchers.name, matchers.fallback, str(out), results,
+                                 time.perf_counter() - t0)
+        write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from pipeline.atomic import h5_atomic
+from pipeline.io.h5 import read_h5
 from pipeline.io.pairs_file import Pair
 
 
@@ -34,7 +34,7 @@ def write_keypoints_file(
 
 def read_keypoints(path: Path) -> dict[str, np.ndarray]:
     """All merged keypoints, by image name."""
-    with h5py.File(path, "r") as fh:
+    with read_h5(path) as fh:
         if "keypoints" not in fh:
             return {}
         return {name: fh["keypoints"][name][()] for name in fh["keypoints"]}
@@ -42,7 +42,7 @@ def read_keypoints(path: Path) -> dict[str, np.ndarray]:
 
 def read_merged_matches(path: Path, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
     """Merged matches (uint32 (M, 2) keypoint indices) of the ``pairs`` present in ``keypoints.h5``."""
-    with h5py.File(path, "r") as fh:
+    with read_h5(path) as fh:
         if "matches" not in fh:
             return {}
         group = fh["matches"]

@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from pipeline.io.h5 import read_h5
 from pipeline.io.pairs_file import Pair
 
 logger = logging.getLogger(__name__)
@@ -138,7 +139,7 @@ def read_matches(path: Path, pairs: list[Pair], identities: dict[str, str] | Non
     """Read the matches of ``pairs`` (empty arrays for a pair that is absent, or that was matched from
     other image contents when ``identities`` are given), opening the file once."""
     out = {}
-    with h5py.File(path, "r") as fh:
+    with read_h5(path) as fh:
         for a, b in pairs:
             if pair_done(fh, a, b, pair_identity(identities, a, b)):
                 g = fh[a][b]

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 from pipeline.atomic import h5_atomic
+from pipeline.io.h5 import read_h5
 from pipeline.io.pairs_file import Pair
 
 Verified = dict[Pair, tuple[np.ndarray, np.ndarray]]
@@ -31,7 +31,7 @@ def write_verified(path: Path, verified: Verified, num_matches: dict[Pair, int])
 def read_verified(path: Path) -> Verified:
     """All verified pairs: {(name0, name1): (F, inlier index pairs)}."""
     out = {}
-    with h5py.File(path, "r") as fh:
+    with read_h5(path) as fh:
         for a in sorted(fh):
             for b in sorted(fh[a]):
                 out[(a, b)] = (fh[a][b]["F"][()], fh[a][b]["inliers"][()])
@@ -40,5 +40,5 @@ def read_verified(path: Path) -> Verified:
 
 def read_inlier_counts(path: Path) -> dict[Pair, int]:
     """Inlier count of every verified pair: the weighted edges of the verified graph."""
-    with h5py.File(path, "r") as fh:
+    with read_h5(path) as fh:
         return {(a, b): len(fh[a][b]["inliers"]) for a in sorted(fh) for b in sorted(fh[a])}

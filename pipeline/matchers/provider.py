@@ -20,7 +20,7 @@ def topicfm_source(topicfm_conf: dict) -> str | None:
     the SIFT fallback; ``random_init`` never stands in for weights the config names)."""
     weights = topicfm_conf["weights"]
     if weights:
-        return "weights" if Path(str(weights)).is_file() else None
+        return "weights" if Path(str(weights)).exists() else None  # a folder is refused by the loader, by name
     return "random" if topicfm_conf["random_init"] else None
 
 

@@ -49,8 +49,13 @@ def read_state_dict(path: str | Path, allow_pickle: bool = False) -> dict[str, t
     unless ``allow_pickle`` (unpickling runs code from the file: only for checkpoints you trust).
     """
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointMismatchError(f"{path}: is a folder, not a checkpoint file ({RELEASE_HINT})")
     if not path.is_file():
         raise WeightsNotFoundError(f"TopicFM weights {path} not found: {RELEASE_HINT}")
+    if path.suffix != ".safetensors" and not _looks_like_torch_file(path):
+        raise CheckpointMismatchError(f"{path}: not a checkpoint (neither a torch zip / pickle file nor .safetensors); "
+                                      f"{RELEASE_HINT}")
     if path.suffix == ".safetensors":
         from safetensors import SafetensorError
         from safetensors.torch import load_file
@@ -85,6 +90,13 @@ def read_state_dict(path: str | Path, allow_pickle: bool = False) -> dict[str, t
             logger.info("%s: ignoring %d non-matcher entries (%s)", path, len(ignored), ", ".join(ignored[:5]))
         return {k[len(PREFIX) :]: v for k, v in raw.items() if k.startswith(PREFIX)}
     return dict(raw)
+
+
+def _looks_like_torch_file(path: Path) -> bool:
+    """Whether the file starts like what ``torch.save`` writes: a zip archive, or a pickle (protocol 2+)."""
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    return head.startswith(b"PK\x03\x04") or (len(head) >= 2 and head[0] == 0x80 and 2 <= head[1] <= 5)
 
 
 def _count(state: dict[str, torch.Tensor], prefix: str) -> int:
