@@ -56,8 +56,15 @@ SWITCHES = {
     "relaxed_pass": ["mapping.relaxed_pass=true"],
     "final_ba": ["mapping.final_ba=true"],
     "scale_threshold": ["verification.scale_threshold=true"],
+    # round 3: more evidence on low-texture objects, and the models a weak link splits put together again
+    "clahe2": ["matcher.sift.clahe=2.0"],
+    "clahe4": ["matcher.sift.clahe=4.0"],
+    "robust_mapping": ["mapping.merge_models=true", "mapping.relaxed_pass=true", "mapping.final_ba=true"],
+    "clahe4_robust_mapping": ["matcher.sift.clahe=4.0", "mapping.merge_models=true", "mapping.relaxed_pass=true",
+                              "mapping.final_ba=true"],
 }
-VARIANTS = {"base": [], **SWITCHES, "all": sorted({o for v in SWITCHES.values() for o in v})}
+VARIANTS = {"base": [], **SWITCHES, "all": sorted({o for v in SWITCHES.values() if "matcher.sift.clahe=2.0" not in v
+                                                   for o in v})}
 # Synthetic scenes: (scene name, make_scene keyword arguments).
 SYNTHETIC = {
     "low-texture": {"n_images": 12, "texture": "low"},
@@ -68,6 +75,9 @@ SYNTHETIC = {
     "arc-gap": {"n_images": 12, "gap_deg": 180.0},
     "off-centre": {"n_images": 12, "principal_offset": (0.03, -0.02)},
     "off-centre-narrow": {"n_images": 12, "principal_offset": (0.03, -0.02), "focal_scale": 2.5},
+    # a plaster object on a dark background, the lamp turning with the camera (pipeline.synth.turntable)
+    "turntable48": {"n_images": 48, "layout": "turntable"},
+    "turntable16": {"n_images": 16, "layout": "turntable"},
 }
 
 
@@ -126,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="extra override for every variant (e.g. matcher.name=sift, the default here)")
+    p.add_argument("--base", choices=["first", "defaults"], default="first",
+                   help="what each variant starts from: the first defaults (BASE) or today's configs/default.yaml")
     p.add_argument("--work", type=Path, default=None)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -134,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     root, labels = make_root(None if args.no_real else args.data.resolve(), not args.no_synthetic, work)
     table: dict[str, dict[str, dict]] = {}
     for variant in args.variants:
-        config = load_config(None, ["matcher.name=sift", *BASE, *VARIANTS[variant], *args.overrides])
+        base = BASE if args.base == "first" else []
+        config = load_config(None, ["matcher.name=sift", *base, *VARIANTS[variant], *args.overrides])
         out = work / f"submission-{variant}.csv"
         t0 = time.perf_counter()
         summary = run(root, out, config, work=work / "stages", split="train")

@@ -50,6 +50,7 @@ from pipeline.imc2025.picture import draw_dataset_graph  # noqa: E402
 from pipeline.imc2025.run import verified_components  # noqa: E402
 from pipeline.imc2025.submission import Assigned, write_imc2025_submission  # noqa: E402
 from pipeline.mapping import load_models, poses_by_name  # noqa: E402
+from pipeline.synth import make_scene  # noqa: E402
 from pipeline.synth.imc2025 import IMC2025_LABEL_COLUMNS, IMC2025_THRESHOLD_COLUMNS, NAN_ROTATION, NAN_TRANSLATION  # noqa: E402
 
 logger = logging.getLogger("bench_imc2025")
@@ -59,18 +60,22 @@ DATASET = "devmix"
 METHODS = ("ours-whole", "ours-split", "one-cluster", "components")
 
 
-def build_dataset(imc_train: Path, pair_sets: Path, root: Path) -> tuple[Path, Path, dict[str, str]]:
-    """Copy the dev scenes and the distractors into ``root/train/devmix/``; write labels and thresholds.
+def build_dataset(imc_trains: list[Path], pair_sets: Path, root: Path) -> tuple[Path, Path, dict[str, str]]:
+    """Copy the scenes of every IMC2023-layout train folder of ``imc_trains`` and the distractors into
+    ``root/train/devmix/``; write labels and thresholds.
 
     Returns the labels and thresholds CSVs and the GT scene of every neutral image name.
     """
     folder = root / "train" / DATASET
     folder.mkdir(parents=True, exist_ok=True)
-    with open(imc_train / "train_labels.csv", newline="") as fh:
-        poses = {r["image_path"]: (r["rotation_matrix"], r["translation_vector"]) for r in csv.DictReader(fh)}
-    labels, scene_of = [], {}
-    sources = [(f"{d.name}/{s.name}/images/{p.name}", s.name, p) for d in sorted(imc_train.iterdir()) if d.is_dir()
-               for s in sorted(d.iterdir()) if (s / "images").is_dir() for p in list_images(s / "images")]
+    labels, scene_of, thresholds, sources, poses = [], {}, [], [], {}
+    for imc_train in imc_trains:
+        with open(imc_train / "train_labels.csv", newline="") as fh:
+            poses.update({r["image_path"]: (r["rotation_matrix"], r["translation_vector"]) for r in csv.DictReader(fh)})
+        sources += [(f"{d.name}/{s.name}/images/{p.name}", s.name, p) for d in sorted(imc_train.iterdir()) if d.is_dir()
+                    for s in sorted(d.iterdir()) if (s / "images").is_dir() for p in list_images(s / "images")]
+        with open(imc_train / "train_thresholds.csv", newline="") as fh:
+            thresholds += [[DATASET, r["scene"], r["thresholds"]] for r in csv.DictReader(fh)]
     sources += [(f"pairs/{d.name}/{p.name}", OUTLIERS, p) for d in sorted(pair_sets.iterdir()) if (d / "images").is_dir()
                 for p in list_images(d / "images")]
     for key, scene, path in sources:
@@ -79,8 +84,6 @@ def build_dataset(imc_train: Path, pair_sets: Path, root: Path) -> tuple[Path, P
         R, t = poses[key] if scene != OUTLIERS else (NAN_ROTATION, NAN_TRANSLATION)
         labels.append([DATASET, scene, name, R, t])
         scene_of[name] = scene
-    with open(imc_train / "train_thresholds.csv", newline="") as fh:
-        thresholds = [[DATASET, r["scene"], r["thresholds"]] for r in csv.DictReader(fh)]
     labels_csv, thresholds_csv = root / "train" / "train_labels.csv", root / "train" / "train_thresholds.csv"
     write_csv_atomic(labels_csv, IMC2025_LABEL_COLUMNS, sorted(labels, key=lambda r: (r[1], r[2])))
     write_csv_atomic(thresholds_csv, IMC2025_THRESHOLD_COLUMNS, thresholds)
@@ -122,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--imc", type=Path, default=SHARED / "imc" / "train", help="IMC2023-layout train folder (dev scenes)")
     p.add_argument("--pairs", type=Path, default=SHARED / "pairs", help="pair sets whose images are the distractors")
+    p.add_argument("--turntables", action="store_true",
+                   help="also mix in two rendered turntable scenes (pipeline.synth.turntable): a 48-view ring and a "
+                        "sparse 16-view ring of a low-texture object on a dark background")
     p.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one, removed)")
     p.add_argument("--config", default="configs/fast_cpu.yaml", help="config (default: SIFT at 1024 px, 4000 keypoints)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -136,7 +142,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     work = args.work.resolve() if args.work else Path(tempfile.mkdtemp(prefix="bench_imc2025_"))
     started = time.perf_counter()
-    labels_csv, thresholds_csv, scene_of = build_dataset(args.imc, args.pairs, work / "data")
+    trains = [args.imc]
+    if args.turntables:
+        for k, n in enumerate((48, 16)):
+            make_scene(work / "turntables", n_images=n, seed=k, dataset="turntable", scene=f"turntable{n}",
+                       layout="turntable")
+        trains.append(work / "turntables" / "train")
+    labels_csv, thresholds_csv, scene_of = build_dataset(trains, args.pairs, work / "data")
     config = load_config(args.config, ["matcher.name=sift", *args.overrides, "imc2025.split_components=false"])
     split_config = load_config(args.config, ["matcher.name=sift", *args.overrides, "imc2025.split_components=true"])
     rows = detect_imc2025(work / "data").rows

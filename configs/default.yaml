@@ -58,6 +58,8 @@ matcher:
     max_size: 1600          # images are downscaled so the longest side is at most this
     max_keypoints: 8000
     root_sift: true         # RootSIFT descriptors (L1-normalise, sqrt)
+    upright: false          # descriptors along the image's x axis instead of each keypoint's orientation (COLMAP's
+                            # upright option): not rotation invariant, so turned images are matched upright (orientation)
     ratio: 0.85             # Lowe ratio test threshold
     mutual: true            # keep only mutual nearest neighbours
     precision: auto         # auto | fp32 | bf16: the descriptor search; every choice gives the same matches, only
@@ -65,9 +67,22 @@ matcher:
                             # BF16 measured once per process), else fp32 (pipeline/hardware.py; logged once)
     device: auto            # auto | cpu | cuda: where descriptor products run (auto: CUDA when present; extraction
                             # is OpenCV on the CPU either way)
+    clahe: 0.0              # contrast-limited histogram equalisation (8x8 tiles) before detection, with this clip
+                            # limit (0: off): faint texture on dark, low-contrast objects gets keypoints and matches
     contrast_threshold: 0.0025  # OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
                                 # so where an image has that many above 0.02 (COLMAP's default peak threshold)
                                 # nothing changes; low-texture images get weaker ones instead of none
+
+orientation:
+  # Images stored turned by 90/180/270 degrees (a camera held sideways, EXIF ignored) are found from SIFT matches
+  # (each keypoint's orientation; pipeline/orientation.py) and matched upright by matchers that are not rotation
+  # invariant (TopicFM); keypoints, COLMAP and the poses stay in the stored image frame. SIFT needs none of it.
+  detect: true
+  max_size: 640           # longest side of the low-resolution SIFT used to find the turns
+  max_keypoints: 2000
+  threshold_px: 1.5       # MAGSAC threshold in pixels of that resolution
+  min_inliers: 20         # a pair says how its images are turned when it has this many verified matches...
+  min_agreement: 0.7      # ...and this share of them agree on one quarter turn
 
 merge:
   # Detector-free (TopicFM) per-pair matches are merged into one keypoint set per image so tracks

@@ -83,6 +83,24 @@ def _check_pixel_count(path: Path) -> None:
                          f"{MAX_IMAGE_PIXELS / 1e6:.0f} MP; skipped (its row gets the fallback pose)")
 
 
+def upright(image: np.ndarray, degrees: int) -> np.ndarray:
+    """The image turned back upright (``degrees``: how it is turned, as :func:`pipeline.orientation.detect` says)."""
+    return np.ascontiguousarray(np.rot90(image, -(degrees // 90) % 4)) if degrees % 360 else image
+
+
+def upright_to_stored(points: np.ndarray, degrees: int, stored_size: tuple[int, int]) -> np.ndarray:
+    """Pixel coordinates (x, y; centres at integers) in the upright image -> in the stored image of
+    (width, height) ``stored_size`` that is the upright one turned by ``degrees``."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    turns = (degrees // 90) % 4
+    width, height = stored_size if turns % 2 == 0 else stored_size[::-1]  # the upright image's size
+    for _ in range(turns):
+        # One quarter turn (np.rot90, k=1) of an image of width W: pixel (x, y) -> (y, W - 1 - x).
+        pts = np.column_stack([pts[:, 1], width - 1 - pts[:, 0]])
+        width, height = height, width
+    return pts.astype(np.float32)
+
+
 def image_size(path: str | Path) -> tuple[int, int]:
     """Return (width, height) of an image, decoding it (and so validating it) once."""
     image = read_image(path, grayscale=True)

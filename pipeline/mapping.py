@@ -88,18 +88,23 @@ def _global_options(conf: dict) -> pycolmap.GlobalPipelineOptions:
     )
 
 
-def model_score(models: Models) -> tuple[int, float]:
-    """How good a set of models is: (images registered in the best model, minus its mean reprojection error)."""
+def model_score(models: Models, min_size: int = 3) -> tuple[int, int, float]:
+    """How good a set of models is, compared in this order: images registered in the largest model (the
+    one an IMC2023/2024 submission takes), images registered in all models of at least ``min_size``
+    images (what the other models add: an IMC2025 cluster each), minus the largest model's mean
+    reprojection error."""
     k = best_model(models)
     if k is None:
-        return (0, 0.0)
-    return (models[k].num_reg_images(), -float(models[k].compute_mean_reprojection_error()))
+        return (0, 0, 0.0)
+    names = {im.name for m in models.values() if m.num_reg_images() >= min_size
+             for im in m.images.values() if im.has_pose}
+    return (models[k].num_reg_images(), len(names), -float(models[k].compute_mean_reprojection_error()))
 
 
 def _attempts(conf: dict, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models:
     """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
     best: Models = {}
-    best_score = (0, 0.0)
+    best_score = (0, 0, 0.0)
     for k in range(int(conf["attempts"])):
         if k and clock.limited:
             break
@@ -108,7 +113,7 @@ def _attempts(conf: dict, database: Path, image_dir: Path, work: Path, clock: _C
         models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
                                                    _incremental_options(conf, int(conf["seed"]) + k, clock=clock)))
         clock.check()
-        score = model_score(models)
+        score = model_score(models, int(conf["min_model_size"]))
         if k == 0 or score > best_score:
             if k:
                 logger.info("mapping attempt %d (seed %d) is better: %s vs %s", k, int(conf["seed"]) + k,

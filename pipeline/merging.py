@@ -1,4 +1,4 @@
-"""Merging partial models of one scene: align another model to the best one, then re-triangulate and adjust.
+"""Merging partial models of one scene: align one model to another, then re-triangulate and adjust.
 
 COLMAP's mapper starts a new model when it cannot register an image into the current one, so a
 scene joined by a weak link (a few pairs with too few inliers for the registration thresholds)
@@ -185,8 +185,8 @@ def _merge_one(
         logger.info("merge: model of %d images not merged: mean reprojection error %.2f px after the merge, "
                     "%.2f px before", size, error, before)
         return None
-    logger.info("merge: model of %d images merged into the best one (%d inliers of %d, %d spanning tracks, "
-                "%.2f px): %d -> %d images", size, n_in, len(src), spanning, error, target.num_reg_images(),
+    logger.info("merge: model of %d images merged into one of %d (%d inliers of %d, %d spanning tracks, "
+                "%.2f px): %d images", size, target.num_reg_images(), n_in, len(src), spanning, error,
                 merged.num_reg_images())
     return merged
 
@@ -202,7 +202,12 @@ def merge_models(
     max_relative_error: float,
     seed: int = 0,
 ) -> Models:
-    """Merge every model that aligns with the best one into it (largest first); returns the new set of models.
+    """Merge every pair of models that aligns, largest first, until no merge is left; returns the new models.
+
+    Each model is tried as the target of every smaller one, in order of size; a merge replaces the
+    target and drops the merged model, and a pair that failed is tried again only once one of the
+    two has changed (grown by another merge). So models that align only with each other (not with
+    the largest) are merged too, and a model that aligns only with the grown best one still joins.
 
     ``options``: the triangulation options (their ``min_num_matches`` decides which verified pairs
     make tracks); ``ba_options``: the final bundle adjustment's; ``min_inliers``: the least
@@ -212,17 +217,35 @@ def merge_models(
     """
     if len(models) < 2:
         return models
-    order = sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
-    target, rest = models[order[0]], [models[k] for k in order[1:]]
+    pool = [models[k] for k in sorted(models, key=lambda k: (-models[k].num_reg_images(), k))]
+    versions = list(range(len(pool)))  # a new number whenever a model changes
+    failed: set[tuple[int, int]] = set()
     pairs = read_inlier_pairs(database)
-    kept: list[pycolmap.Reconstruction] = []
-    for n, other in enumerate(rest):
-        if _registered(other) <= _registered(target):
-            continue  # nothing of its own: dropped
-        merged = _merge_one(target, other, pairs, database, image_dir, work / f"merge-{n}", options, ba_options,
-                            min_inliers, max_relative_error, seed)
-        if merged is None:
-            kept.append(other)
-        else:
-            target = merged
-    return with_best(target, kept)
+    attempt, changed = 0, True
+    while changed and len(pool) > 1:
+        changed = False
+        for i in range(len(pool)):
+            for j in range(i + 1, len(pool)):
+                if (versions[i], versions[j]) in failed:
+                    continue
+                if _registered(pool[j]) <= _registered(pool[i]):  # nothing of its own: dropped
+                    merged: pycolmap.Reconstruction | None = pool[i]
+                else:
+                    attempt += 1
+                    merged = _merge_one(pool[i], pool[j], pairs, database, image_dir, work / f"merge-{attempt}",
+                                        options, ba_options, min_inliers, max_relative_error, seed)
+                if merged is None:
+                    failed.add((versions[i], versions[j]))
+                    continue
+                pool[i], versions[i] = merged, max(versions) + 1
+                del pool[j], versions[j]
+                changed = True
+                break
+            if changed:
+                break
+        order = sorted(range(len(pool)), key=lambda k: -pool[k].num_reg_images())  # keep largest first
+        pool, versions = [pool[k] for k in order], [versions[k] for k in order]
+    if len(pool) < len(models):
+        logger.info("merge: %d model(s) -> %d (%s images)", len(models), len(pool),
+                    ", ".join(str(m.num_reg_images()) for m in pool))
+    return with_best(pool[0], pool[1:])

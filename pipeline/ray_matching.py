@@ -64,7 +64,7 @@ from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
-from pipeline.match_pairs import ImageCache
+from pipeline.match_pairs import ImageCache, match_pair
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
 
@@ -97,13 +97,16 @@ class PairWorker:
         """Cumulative counters of this actor: pairs asked for, images decoded (and extracted), CPU seconds."""
         return {"pairs": self.calls, "images": self.cache.loaded, "cpu_s": time.process_time()}
 
-    def prepare(self, image_dir: str, cache_size: int) -> None:
-        """Start a scene: images come from ``image_dir``; the cache of the previous scene is dropped."""
+    def prepare(self, image_dir: str, cache_size: int, rotations: dict[str, int] | None = None) -> None:
+        """Start a scene: images come from ``image_dir``, turned upright by ``rotations``; the cache of the
+        previous scene is dropped."""
         self.cache.image_dir, self.cache.size = Path(image_dir), max(2, int(cache_size))
+        self.cache.rotations = dict(rotations or {})
         self.cache.items.clear()
 
-    def _item(self, name: str, blob: Any) -> Any:
-        return self.cache.get(name, (lambda: _decode(name, ray.get(blob))) if blob is not None else None)
+    @staticmethod
+    def _load(name: str, blob: Any) -> Any:
+        return (lambda: _decode(name, ray.get(blob))) if blob is not None else None
 
     def match(self, a: str, b: str, blobs: list | None = None) -> tuple[bool, Any]:
         """Match one pair: ``(True, matches)``, or ``(False, message)`` when an image cannot be read.
@@ -117,12 +120,9 @@ class PairWorker:
             os._exit(1)
         ba, bb = blobs if blobs is not None else (None, None)
         try:
-            ia, ib = self._item(a, ba), self._item(b, bb)
+            return True, match_pair(self.matcher, self.cache, a, b, (self._load(a, ba), self._load(b, bb)))
         except ImageError as exc:
             return False, str(exc)
-        if self.features:
-            return True, self.matcher.match_features(ia, ib)  # type: ignore[attr-defined]
-        return True, self.matcher.match(ia, ib)
 
 
 def _decode(name: str, data: bytes | None) -> np.ndarray:
@@ -335,6 +335,7 @@ class _Blobs:
 def run(
     matcher_config: dict, image_dir: Path, pairs: list[Pair], out: Path, identities: dict[str, str] | None = None,
     ray_conf: dict | None = None, *, signature: dict | None = None, cache_size: int = 64,
+    rotations: dict[str, int] | None = None,
 ) -> dict[str, int]:
     """Match ``pairs`` of ``image_dir`` into ``out`` on Ray actors; return counts (matched, failed, resumed).
 
@@ -342,7 +343,7 @@ def run(
     one actually in use, e.g. ``sift`` after a TopicFM fallback); ``signature`` the driver's matcher
     signature, which every actor's must equal (default: the first actor's). ``ray_conf`` is the
     ``run.ray`` section plus the options in the module docstring. Same files and counts as
-    :func:`pipeline.match_pairs.run`.
+    :func:`pipeline.match_pairs.run` (``rotations`` as there).
     """
     conf, matcher_config = _options(_plain(ray_conf or {})), _plain(matcher_config)
     image_dir, out = Path(image_dir), Path(out)
@@ -354,7 +355,7 @@ def run(
     try:
         todo = writer.todo(pairs, identities, counts)
         if todo:
-            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts).run(todo)
+            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts, rotations).run(todo)
         finished = True
     finally:
         writer.close(finished=finished)
@@ -365,9 +366,9 @@ class _Dispatcher:
     """Feeds chunks of pairs to the pool's actors, writes results as they come, replaces dead actors."""
 
     def __init__(self, pool: _Pool, conf: dict, image_dir: Path, cache_size: int, writer: MatchesWriter,
-                 identities: dict[str, str] | None, counts: dict[str, int]) -> None:
+                 identities: dict[str, str] | None, counts: dict[str, int], rotations: dict[str, int] | None) -> None:
         self.pool, self.conf, self.writer, self.identities, self.counts = pool, conf, writer, identities, counts
-        self.image_dir, self.cache_size = image_dir, cache_size
+        self.image_dir, self.cache_size, self.rotations = image_dir, cache_size, dict(rotations or {})
         self.blobs = _Blobs(image_dir) if conf["ship_images"] else None
         self.window = max(1, int(conf["inflight_per_worker"]))
         self.inflight: dict[Any, tuple[_Slot, int, Pair]] = {}  # ref -> (slot, actor generation, pair)
@@ -378,7 +379,7 @@ class _Dispatcher:
         for slot in self.pool.slots:
             slot.pending.clear()
             slot.inflight = 0
-            slot.actor.prepare.remote(str(self.image_dir), self.cache_size)
+            slot.actor.prepare.remote(str(self.image_dir), self.cache_size, self.rotations)
         stall = float(self.conf["stall_timeout_s"])
         last = time.monotonic()
         try:
@@ -460,4 +461,4 @@ class _Dispatcher:
         slot.generation += 1
         slot.inflight = 0  # the dead actor's other calls still come back (as errors) and are requeued one by one
         _check_signatures([slot.actor], self.pool.signature, float(self.conf["start_timeout_s"]))
-        slot.actor.prepare.remote(str(self.image_dir), self.cache_size)
+        slot.actor.prepare.remote(str(self.image_dir), self.cache_size, self.rotations)

@@ -32,8 +32,8 @@ SceneFunction = Callable[..., SceneResult]  # reconstruct.reconstruct_scene(scen
 class FrozenMatcher:
     """A dense matcher as the stages after matching see it: name and signature, no network."""
 
-    def __init__(self, name: str, signature: dict) -> None:
-        self.name, self._signature = name, signature
+    def __init__(self, name: str, signature: dict, rotation_invariant: bool) -> None:
+        self.name, self._signature, self.rotation_invariant = name, signature, rotation_invariant
 
     def signature(self) -> dict:
         """The driver's matcher settings (the matches file name and the stage keys come from them)."""
@@ -61,7 +61,8 @@ class FrozenFeatureMatcher(FrozenMatcher):
 def freeze(matcher: Matcher) -> FrozenMatcher:
     """The stand-in of ``matcher`` that a scene task uses."""
     shared = isinstance(matcher, FeatureMatcher) and bool(matcher.shares_keypoints)
-    return (FrozenFeatureMatcher if shared else FrozenMatcher)(matcher.name, matcher.signature())
+    return (FrozenFeatureMatcher if shared else FrozenMatcher)(matcher.name, matcher.signature(),
+                                                               bool(matcher.rotation_invariant))
 
 
 class FrozenProvider:

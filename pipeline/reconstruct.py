@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from pipeline import database, hardware, keypoints, mapping, match_pairs, pairs, verification
+from pipeline import database, hardware, keypoints, mapping, match_pairs, orientation, pairs, verification
 from pipeline.atomic import write_text_atomic
 from pipeline.cache import done_info, run_stage, stage_key
 from pipeline.cameras import CameraPrior, camera_groups, camera_priors
@@ -58,6 +58,7 @@ class SceneRun:
     priors: dict[str, CameraPrior] = field(default_factory=dict)
     groups: dict[str, int] = field(default_factory=dict)  # camera index of each image
     pairs: list[Pair] = field(default_factory=list)
+    rotations: dict[str, int] = field(default_factory=dict)  # degrees each image is turned by (pipeline.orientation)
     keys: dict[str, str] = field(default_factory=dict)
     match_counts: dict[str, int] = field(default_factory=dict)  # this run's matching (also when not marked done)
     paths: dict[str, Path] = field(default_factory=dict)
@@ -76,6 +77,12 @@ class SceneRun:
     def identities(self) -> dict[str, str]:
         """Image name -> content identity."""
         return {n: i.identity for n, i in self.infos.items()}
+
+    @property
+    def match_identities(self) -> dict[str, str]:
+        """Image name -> what its matches depend on: its content and the turn it is matched upright from."""
+        return {n: f"{i.identity}@{self.rotations[n]}" if self.rotations.get(n) else i.identity
+                for n, i in self.infos.items()}
 
 
 @dataclass(frozen=True)
@@ -96,16 +103,40 @@ def _collect_pairs(s: SceneRun, out: Path, result: SceneResult) -> None:
     result.pairs = len(s.pairs)
 
 
+def _orientation_inputs(s: SceneRun) -> object:
+    """What the orientation stage depends on: its settings, and whether the matcher needs images upright."""
+    return [s.config["orientation"], bool(getattr(s.matcher, "rotation_invariant", False))]
+
+
+def _compute_orientation(s: SceneRun, out: Path) -> dict:
+    conf = s.config["orientation"]
+    if getattr(s.matcher, "rotation_invariant", False) or not conf["detect"]:
+        why = "off (orientation.detect)" if not conf["detect"] else f"not needed ({s.matcher.name} is rotation invariant)"
+        rotations: dict[str, int] = {}
+    else:
+        rotations = orientation.detect(s.scene.image_dir, s.names, s.pairs, conf)
+        turned = {n: d for n, d in rotations.items() if d}
+        why = f"{len(turned)} of {len(rotations)} image(s) turned" + (
+            ": " + ", ".join(f"{n} {d}" for n, d in sorted(turned.items())[:8]) if turned else "")
+    logger.info("%s: orientation %s", s.scene.key, why)
+    write_text_atomic(out, json.dumps({"rotations": {n: d for n, d in sorted(rotations.items()) if d}}, indent=1))
+    return {"turned": sum(1 for d in rotations.values() if d)}
+
+
+def _collect_orientation(s: SceneRun, out: Path, result: SceneResult) -> None:
+    s.rotations = {n: int(d) for n, d in json.loads(out.read_text(encoding="utf-8"))["rotations"].items()}
+
+
 def _compute_matches(s: SceneRun, out: Path) -> dict:
     if s.config["run"]["executor"] == "ray":
         from pipeline import ray_matching  # imports ray: only when asked for
 
         # the matcher in use (SIFT after a TopicFM fallback), so the actors build the same one
         conf = {**s.config["matcher"], "name": s.matcher.name}
-        counts = ray_matching.run(conf, s.scene.image_dir, s.pairs, out, s.identities, s.config["run"]["ray"],
-                                  signature=s.matcher.signature())
+        counts = ray_matching.run(conf, s.scene.image_dir, s.pairs, out, s.match_identities, s.config["run"]["ray"],
+                                  signature=s.matcher.signature(), rotations=s.rotations)
     else:
-        counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.identities)
+        counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.match_identities, rotations=s.rotations)
     s.match_counts = counts
     return {"counts": counts, "complete": counts["failed"] == 0}  # failed pairs: retried by the next run
 
@@ -163,17 +194,21 @@ def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
         alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out, _timeout(s))
     finally:
         remove_tree(alt_db, s.work)
-    (n_grouped, neg_grouped), (n_alt, neg_alt) = mapping.model_score(models), mapping.model_score(alt)
+    min_size = int(s.config["mapping"]["min_model_size"])
+    (n_grouped, all_grouped, neg_grouped) = mapping.model_score(models, min_size)
+    (n_alt, all_alt, neg_alt) = mapping.model_score(alt, min_size)
     ratio = float(s.config["cameras"]["fallback_error_ratio"])
-    keep = n_alt > n_grouped or (n_alt == n_grouped and -neg_grouped > ratio * -neg_alt)
-    logger.info("%s: grouped cameras: %d images at %.3f px; per-image cameras: %d images at %.3f px: kept %s",
-                s.scene.key, n_grouped, -neg_grouped, n_alt, -neg_alt, "per-image" if keep else "grouped")
+    keep = (n_alt, all_alt) > (n_grouped, all_grouped) or (
+        (n_alt, all_alt) == (n_grouped, all_grouped) and -neg_grouped > ratio * -neg_alt)
+    logger.info("%s: grouped cameras: %d images (%d in all models) at %.3f px; per-image cameras: %d images (%d) "
+                "at %.3f px: kept %s", s.scene.key, n_grouped, all_grouped, -neg_grouped, n_alt, all_alt, -neg_alt,
+                "per-image" if keep else "grouped")
     if keep:
         remove_tree(out, s.work)
         alt_out.rename(out)
     else:
         remove_tree(alt_out, s.work)
-    return {"grouped": [n_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, round(-neg_alt, 4)],
+    return {"grouped": [n_grouped, all_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, all_alt, round(-neg_alt, 4)],
             "kept": "per_image" if keep else "grouped"}
 
 
@@ -199,10 +234,12 @@ STAGE_TABLE: tuple[Stage, ...] = (
           lambda s, out: {"counts": pairs.run(s.config["pairs"], s.config["matcher"]["topicfm"], s.scene.image_dir,
                                               s.names, out)},
           _collect_pairs),
+    Stage("orientation", lambda s: s.work / "orientation.json", _orientation_inputs, _compute_orientation,
+          _collect_orientation),
     Stage("matches", lambda s: s.work / match_pairs.output_name(s.matcher),
           lambda s: s.matcher.signature(), _compute_matches, _collect_matches, resumable=True),
     Stage("keypoints", lambda s: s.work / "keypoints.h5", _cell_px,
-          lambda s, out: keypoints.run(_cell_px(s), s.paths["matches"], s.pairs, out, s.identities), _nothing),
+          lambda s, out: keypoints.run(_cell_px(s), s.paths["matches"], s.pairs, out, s.match_identities), _nothing),
     Stage("verification", lambda s: s.work / "verified.h5",
           lambda s: [s.config["verification"], s.config["run"]["seed"], _working_scales(s)],
           lambda s, out: verification.run(s.config["verification"], s.paths["keypoints"], s.pairs, out,

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 from pipeline.geometry import Pose
 
-STAGES = ("images", "pairs", "matches", "keypoints", "verification", "database", "mapping")
+STAGES = ("images", "pairs", "orientation", "matches", "keypoints", "verification", "database", "mapping")
 
 
 @dataclass

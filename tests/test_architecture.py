@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "pipeline"
-STAGE_MODULES = {"pipeline.pairs", "pipeline.match_pairs", "pipeline.keypoints", "pipeline.verification",
+STAGE_MODULES = {"pipeline.pairs", "pipeline.orientation", "pipeline.match_pairs", "pipeline.keypoints", "pipeline.verification",
                  "pipeline.database", "pipeline.mapping"}
 
 

@@ -58,7 +58,7 @@ def test_wrongly_shared_cameras_fall_back_to_per_image(tmp_path: Path) -> None:
             tmp_path / "work")
         scores[fallback] = evaluate(labels, thresholds, out, metric="imc2023")["mean"]
     decided = done_info(tmp_path / "work/synthetic/box-scene/sparse")["fallback"]
-    assert decided["kept"] == "per_image" and decided["grouped"][1] > 1.5 * decided["per_image"][1]
+    assert decided["kept"] == "per_image" and decided["grouped"][2] > 1.5 * decided["per_image"][2]
     # Per-image cameras at 320x240 move by +-0.1 with any small change of the matches (contrast threshold
     # 0.019 / 0.02 / 0.021 gave 0.80 / 0.99 / 0.99 in one run), so the bound leaves room for that.
     assert scores["true"] >= 0.8 > 0.5 > scores["false"], scores

@@ -484,3 +484,23 @@ def test_imc2025_dataset(tmp_path: Path) -> None:
     assert files(tmp_path / "two") == files(tmp_path / "one")
     other = synth.make_imc2025(tmp_path / "three", **{**options, "seed": 4})
     assert not set(other.labels) & set(names)
+
+
+def test_turntable_scene_is_dark_lit_from_the_camera_and_reloads(tmp_path: Path) -> None:
+    from pipeline.synth import load_scene, make_scene
+
+    scene = make_scene(tmp_path / "a", n_images=4, seed=0, size=(160, 120), layout="turntable", scene="tt")
+    again = make_scene(tmp_path / "b", n_images=4, seed=0, size=(160, 120), layout="turntable", scene="tt")
+    images = [cv2.imread(str(scene.image_dir / n), cv2.IMREAD_GRAYSCALE) for n in scene.names]
+    for name, image in zip(scene.names, images):
+        assert (scene.image_dir / name).read_bytes() == (again.image_dir / name).read_bytes()  # deterministic
+        assert 0.2 < float((image < 30).mean()) < 0.9  # a dark background around the object
+    styles = {p.style for p in scene.planes}
+    assert styles == {"plaster", "repetitive"} and any(p.specular > 0 for p in scene.planes)
+    loaded = load_scene(tmp_path / "a")
+    assert [(p.name, p.style, p.specular) for p in loaded.planes] == [(p.name, p.style, p.specular) for p in scene.planes]
+    # the views are spread around the ring
+    centres = [scene.centre(n) for n in scene.names]
+    assert min(np.linalg.norm(c - centres[0]) for c in centres[1:]) > 1.0
+    with pytest.raises(ValueError, match="turntable layout takes"):
+        make_scene(tmp_path / "c", n_images=3, layout="turntable", cameras=2)

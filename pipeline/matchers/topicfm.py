@@ -70,6 +70,7 @@ class TopicFMMatcher:
     """Dense TopicFM matcher; see the module docstring for resizing and coordinates."""
 
     name = "topicfm"
+    rotation_invariant = False  # trained on upright images: turned ones are matched upright (pipeline.orientation)
 
     def __init__(self, **conf: Any) -> None:
         unknown = set(conf) - set(default_conf)

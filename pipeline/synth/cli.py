@@ -60,6 +60,9 @@ def cli(argv: list[str]) -> int:
     hard = parser.add_argument_group("harder scenes")
     hard.add_argument("--texture", choices=sorted(TEXTURE_STYLES), default="normal",
                       help="surface texture (low: nearly textureless)")
+    hard.add_argument("--layout", choices=["arc", "turntable"], default="arc",
+                      help="turntable: a low-texture object on a dark background seen from a ring, the lamp turning "
+                           "with the camera (with --texture, --rotate-views and --focal-scale; not with --imc2025)")
     hard.add_argument("--rotate-views", type=_parse_rotations, default=None, metavar="SPEC",
                       help="roll views by 90/180/270 degrees: a fraction (0.25), indices (1,4) or index:deg (1:90)")
     hard.add_argument("--cameras", type=int, default=1, help="intrinsics groups (view i in group i %% N, focal 1x..0.7x)")
@@ -79,8 +82,9 @@ def cli(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     options = {"texture": args.texture, "rotate_views": args.rotate_views, "cameras": args.cameras,
                "wide_baseline": args.wide_baseline}
-    if args.imc2025 and (args.gap or args.principal_offset != (0.0, 0.0) or args.focal_scale != 1.0):
-        parser.error("--gap, --principal-offset and --focal-scale are for one scene, not with --imc2025")
+    if args.imc2025 and (args.gap or args.principal_offset != (0.0, 0.0) or args.focal_scale != 1.0
+                         or args.layout != "arc"):
+        parser.error("--gap, --principal-offset, --focal-scale and --layout are for one scene, not with --imc2025")
     if not 0.0 <= args.gap < 360.0:  # also rejects nan
         parser.error(f"--gap must be in [0, 360) degrees, got {args.gap}")
     if args.imc2025:
@@ -92,5 +96,5 @@ def cli(argv: list[str]) -> int:
         make_scene(args.out, n_images=12 if args.images is None else args.images, seed=args.seed,
                    size=(640, 480) if args.size is None else args.size, dataset=args.dataset, scene=args.scene,
                    gap_deg=args.gap, principal_offset=args.principal_offset, focal_scale=args.focal_scale,
-                   **options)
+                   layout=args.layout, **options)
     return 0

@@ -14,6 +14,7 @@ import numpy as np
 from pipeline.atomic import atomic_path, write_csv_atomic, write_text_atomic
 from pipeline.synth.geometry import Plane, SynthScene, design_scene
 from pipeline.synth.render import TEXTURE_STYLES, render_views
+from pipeline.synth.turntable import design_turntable
 
 logger = logging.getLogger(__name__)
 
@@ -109,7 +110,8 @@ def _scene_to_json(scene: SynthScene) -> str:
         "size": list(scene.size),
         "planes": [
             {"name": p.name, "origin": p.origin.tolist(), "u": p.u.tolist(), "v": p.v.tolist(),
-             "extent": list(p.extent), "texel_m": p.texel_m}
+             "extent": list(p.extent), "texel_m": p.texel_m, **({"style": p.style} if p.style else {}),
+             **({"specular": p.specular} if p.specular else {})}
             for p in scene.planes
         ],
         "cameras": cameras,
@@ -129,7 +131,8 @@ def load_scene(out_dir: str | Path, dataset: str | None = None, scene: str | Non
         raise FileNotFoundError(f"{root}/train/{pattern}: expected one synthetic scene, found {len(found)}")
     doc = json.loads(found[0].read_text(encoding="utf-8"))
     planes = [
-        Plane(p["name"], np.array(p["origin"]), np.array(p["u"]), np.array(p["v"]), tuple(p["extent"]), p["texel_m"])
+        Plane(p["name"], np.array(p["origin"]), np.array(p["u"]), np.array(p["v"]), tuple(p["extent"]), p["texel_m"],
+              p.get("style", ""), float(p.get("specular", 0.0)))
         for p in doc["planes"]
     ]
     cams = doc["cameras"]
@@ -164,6 +167,7 @@ def make_scene(
     gap_deg: float = 0.0,
     principal_offset: tuple[float, float] = (0.0, 0.0),
     focal_scale: float = 1.0,
+    layout: str = "arc",
 ) -> SynthScene:
     """Render the synthetic scene into ``out_dir`` in IMC2023 layout and return its ground truth.
 
@@ -175,16 +179,27 @@ def make_scene(
     ``gap_deg`` that many more degrees between the two halves of the arc (a weak link);
     ``principal_offset`` (dx, dy) principal point off the centre by dx * width, dy * height pixels;
     ``focal_scale`` focal length times this (above 1: narrower field of view).
+    ``layout="turntable"``: a low-texture object on a dark background seen from a ring, the lamp turning
+    with the camera (:mod:`pipeline.synth.turntable`; with ``texture``, ``rotate_views`` and ``focal_scale``).
     """
     check_options(n_images, size, texture)
     key = (seed,)
-    planes, views = design_scene(key, n_images, size, rotate_views=rotate_views, cameras=cameras,
-                                 wide_baseline=wide_baseline, gap_deg=gap_deg, principal_offset=principal_offset,
-                                 focal_scale=focal_scale)
+    if layout == "turntable":
+        if cameras != 1 or wide_baseline or gap_deg or tuple(principal_offset) != (0.0, 0.0):
+            raise ValueError("the turntable layout takes texture, rotate_views and focal_scale only")
+        planes, views = design_turntable(key, n_images, size, rotate_views=rotate_views, focal_scale=focal_scale)
+        look = "turntable"
+    elif layout == "arc":
+        planes, views = design_scene(key, n_images, size, rotate_views=rotate_views, cameras=cameras,
+                                     wide_baseline=wide_baseline, gap_deg=gap_deg, principal_offset=principal_offset,
+                                     focal_scale=focal_scale)
+        look = "daylight"
+    else:
+        raise ValueError(f"layout must be 'arc' or 'turntable', got {layout!r}")
     names = [f"{i:04d}.png" for i in range(n_images)]
     result = SynthScene.from_views(Path(out_dir), dataset, scene, (size[0], size[1]), seed, names, planes, views)
     result.image_dir.mkdir(parents=True, exist_ok=True)
-    for name, image in zip(names, render_views(key, planes, views, texture)):
+    for name, image in zip(names, render_views(key, planes, views, texture, look)):
         write_png(result.image_dir / name, image)
     remove_stale_images(result.image_dir, names)
     write_text_atomic(result.scene_json, _scene_to_json(result))

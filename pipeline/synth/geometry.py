@@ -35,6 +35,8 @@ class Plane:
     v: np.ndarray
     extent: tuple[float, float]
     texel_m: float
+    style: str = ""  # texture style of this surface ("": the scene's)
+    specular: float = 0.0  # strength of a view-dependent highlight (glossy surfaces; used by the turntable look)
 
     @property
     def normal(self) -> np.ndarray:

@@ -14,13 +14,28 @@ MARK_AREA = 150  # texels per random mark
 MARK_MAX = 10  # largest mark radius in texels
 # Texture styles: (noise amplitude factor, texels per mark relative to MARK_AREA, mark contrast, least marks).
 # "low" is nearly textureless: faint noise and a few faint marks.
-TEXTURE_STYLES: dict[str, tuple[float, int, float, int]] = {"normal": (1.0, 1, 1.0, 8), "low": (0.08, 40, 0.15, 2)}
+# "plaster" is "low" in one neutral colour (a white object: every face alike); "repetitive" is a regular pattern
+# (flutes and rings at a fixed period) over plaster: every copy looks alike.
+TEXTURE_STYLES: dict[str, tuple[float, int, float, int]] = {"normal": (1.0, 1, 1.0, 8), "low": (0.08, 40, 0.15, 2),
+                                                            "plaster": (0.13, 25, 0.25, 3), "repetitive": (0.13, 25, 0.25, 3)}
+LOOKS = ("daylight", "turntable")  # how a scene is lit and what lies behind it (see ``render_views``)
+REPEAT_TEXELS = 12  # period of the repetitive pattern
+CAMERA_LIGHT = np.array([0.25, -0.55, -0.8]) / np.linalg.norm([0.25, -0.55, -0.8])  # turntable lamp, camera frame
+SHININESS = 10.0
 
 
 def make_texture(rng: np.random.Generator, columns: int, rows: int, style: str = "normal") -> np.ndarray:
-    """Non-repeating RGB texture: multi-scale noise, blobs, bars, stripes and glyphs (uint8, rows x columns x 3)."""
+    """Non-repeating RGB texture: multi-scale noise, blobs, bars, stripes and glyphs (uint8, rows x columns x 3);
+    ``repetitive`` adds a regular pattern of flutes and rings on top of the low-texture surface."""
+    if style == "repetitive":
+        base = make_texture(rng, columns, rows, "plaster").astype(np.float32)
+        a, b = np.meshgrid(np.arange(columns), np.arange(rows))
+        pattern = 0.5 + 0.5 * np.cos(2 * np.pi * a / REPEAT_TEXELS) * (0.6 + 0.4 * np.cos(2 * np.pi * b / (4 * REPEAT_TEXELS)))
+        return np.clip(base * (0.75 + 0.35 * pattern[..., None]), 0, 255).astype(np.uint8)
     noise_gain, sparsity, contrast, least = TEXTURE_STYLES[style]
     tint = rng.uniform(-0.15, 0.15, 3).astype(np.float32)
+    if style == "plaster":
+        tint = np.full(3, 0.15, np.float32)  # light grey, the same on every face
     image = np.full((rows, columns, 3), 0.5, np.float32) + tint
     for cell, amplitude in NOISE_OCTAVES:
         grid = rng.random((rows // cell + 3, columns // cell + 3, 3), dtype=np.float32) - 0.5
@@ -102,14 +117,20 @@ def rasterise(
     t: np.ndarray,
     size: tuple[int, int],
     textures: list[np.ndarray] | None = None,
+    look: str = "daylight",
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Per-pixel inverse depth (0 = nothing), plane index (-1 = nothing) and, with textures, float RGB."""
+    """Per-pixel inverse depth (0 = nothing), plane index (-1 = nothing) and, with textures, float RGB.
+
+    ``daylight``: a fixed sun in the world; ``turntable``: a lamp fixed to the camera (the object turns
+    under it), and glossy planes get a Phong highlight that moves with the view."""
     width, height = size
     inv_depth = np.zeros((height, width), np.float64)
     plane_id = np.full((height, width), -1, np.int32)
     colour = np.zeros((height, width, 3), np.float32) if textures is not None else None
     K_inv = np.linalg.inv(K)
     light = np.array([0.4, -0.3, 0.87]) / np.linalg.norm([0.4, -0.3, 0.87])
+    if look == "turntable":
+        light = R.T @ CAMERA_LIGHT
     for index, plane in enumerate(planes):
         box = _plane_bbox(plane, K, R, t, size)
         if box is None:
@@ -138,15 +159,34 @@ def rasterise(
             warped = cv2.warpPerspective(textures[index], shift @ H, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR,
                                          borderMode=cv2.BORDER_REPLICATE)
             shade = 0.6 + 0.4 * max(0.0, float(plane.normal @ light))
-            colour[y0:y1, x0:x1][hit] = warped[hit].astype(np.float32) * shade
+            if look == "turntable":
+                shade = 0.25 + 0.75 * max(0.0, float(plane.normal @ light))
+            lit = warped[hit].astype(np.float32) * shade
+            if look == "turntable" and plane.specular > 0:
+                lit += 255.0 * plane.specular * _highlight(K_inv, R, n_c, us[hit], vs[hit], inv_z[hit])[:, None]
+            colour[y0:y1, x0:x1][hit] = lit
     return inv_depth, plane_id, colour
 
 
-def photograph(colour: np.ndarray, plane_id: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Sky where nothing was hit, then a small brightness change and sensor noise; uint8 RGB."""
+def _highlight(K_inv: np.ndarray, R: np.ndarray, n_c: np.ndarray, us: np.ndarray, vs: np.ndarray,
+               inv_z: np.ndarray) -> np.ndarray:
+    """Phong highlight max(0, r . v)^SHININESS at the given pixels of a plane with camera-frame normal ``n_c``
+    (lamp ``CAMERA_LIGHT`` in the camera frame, v towards the camera)."""
+    rays = (K_inv @ np.stack([us, vs, np.ones_like(us)])).T / inv_z[:, None]
+    view = -rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    reflected = 2.0 * float(n_c @ CAMERA_LIGHT) * n_c - CAMERA_LIGHT
+    return np.clip(view @ reflected, 0.0, 1.0) ** SHININESS
+
+
+def photograph(colour: np.ndarray, plane_id: np.ndarray, rng: np.random.Generator, look: str = "daylight") -> np.ndarray:
+    """The background where nothing was hit (sky for ``daylight``, a dark cloth for ``turntable``), then a
+    small brightness change and sensor noise; uint8 RGB."""
     height = colour.shape[0]
-    sky = np.linspace(np.array([150, 180, 225]), np.array([205, 220, 240]), height, dtype=np.float32)
-    colour = np.where((plane_id < 0)[..., None], sky[:, None, :], colour)
+    if look == "turntable":
+        background = np.full((height, 3), 12.0, np.float32)
+    else:
+        background = np.linspace(np.array([150, 180, 225]), np.array([205, 220, 240]), height, dtype=np.float32)
+    colour = np.where((plane_id < 0)[..., None], background[:, None, :], colour)
     gain = rng.uniform(0.9, 1.1)
     bias = rng.uniform(-8, 8)
     noisy = colour * gain + bias + rng.normal(0.0, 1.2, colour.shape).astype(np.float32)
@@ -162,24 +202,26 @@ def render_view(
     size: tuple[int, int],
     rotation_deg: int,
     rng: np.random.Generator,
+    look: str = "daylight",
 ) -> np.ndarray:
     """Photograph of one view (uint8 RGB); a view rotated in-plane gets the sky and noise of the upright view, rotated."""
-    _, plane_id, colour = rasterise(planes, K, R, t, size, textures)
+    _, plane_id, colour = rasterise(planes, K, R, t, size, textures, look)
     assert colour is not None
     turns = (rotation_deg // 90) % 4
     if not turns:
-        return photograph(colour, plane_id, rng)
-    upright = photograph(np.rot90(colour, -turns), np.rot90(plane_id, -turns), rng)
+        return photograph(colour, plane_id, rng, look)
+    upright = photograph(np.rot90(colour, -turns), np.rot90(plane_id, -turns), rng, look)
     return np.ascontiguousarray(np.rot90(upright, turns))
 
 
 
 def render_views(
-    key: Sequence[int], planes: list[Plane], views: list[View], texture: str = "normal"
+    key: Sequence[int], planes: list[Plane], views: list[View], texture: str = "normal", look: str = "daylight"
 ) -> Iterator[np.ndarray]:
-    """Photographs of the views, in order; textures from the rng stream ``[*key, 1]``, view i's noise from ``[*key, 2, i]``."""
+    """Photographs of the views, in order; textures (each plane's own style, else ``texture``) from the rng
+    stream ``[*key, 1]``, view i's noise from ``[*key, 2, i]``."""
     texture_rng = np.random.default_rng([*key, 1])
-    textures = [make_texture(texture_rng, *plane.texture_shape(), style=texture) for plane in planes]
+    textures = [make_texture(texture_rng, *plane.texture_shape(), style=plane.style or texture) for plane in planes]
     for i, view in enumerate(views):
         yield render_view(planes, textures, view.K, view.R, view.t, view.size, view.rotation_deg,
-                          np.random.default_rng([*key, 2, i]))
+                          np.random.default_rng([*key, 2, i]), look)

@@ -1,0 +1,112 @@
+"""Which way up each image is: in-plane turns by 90, 180 or 270 degrees, found from SIFT matches.
+
+Photo collections (IMC2024/2025) hold images stored rotated (a phone held sideways, EXIF ignored).
+SIFT is rotation invariant, so its matches between a rotated image and an upright one are as good
+as any; and each SIFT keypoint carries its dominant gradient orientation, so over a pair's verified
+matches the differences of the two keypoints' orientations cluster at the relative in-plane turn.
+Detector-free matchers such as TopicFM are not rotation invariant: they match each image turned
+upright (:func:`pipeline.images.upright`), with keypoints mapped back
+(:func:`pipeline.images.upright_to_stored`), so everything after
+matching, COLMAP and the submitted poses included, stays in the stored image frame.
+
+Per scene (:func:`detect`): low-resolution SIFT per image, the scene's pairs matched and verified
+(MAGSAC F), each pair with at least ``min_inliers`` inliers of which at least ``min_agreement``
+agree on one quarter turn gives a relation; the images are turned along a maximum spanning tree of
+those relations (weights: agreeing inliers), and each connected group is offset so that as many
+of its images as possible come out unturned (most photos are stored upright).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.geometry import estimate_fundamental
+from pipeline.images import read_image
+from pipeline.io.pairs_file import Pair
+
+logger = logging.getLogger(__name__)
+
+SEED = 0
+
+
+def relative_turns(angles0: np.ndarray, angles1: np.ndarray) -> tuple[int, float]:
+    """(k, agreement) for matched keypoint orientations (degrees, as OpenCV gives them): image 1 is
+    image 0 turned by ``k`` quarter turns (``np.rot90(image0, k)``), and ``agreement`` is the share of
+    matches whose orientation difference lies within 45 degrees of ``k`` quarter turns."""
+    if len(angles0) == 0:
+        return 0, 0.0
+    # OpenCV measures keypoint angles in image coordinates (y down): np.rot90 by k (counter-clockwise as
+    # shown) lowers them by 90 k degrees.
+    diff = np.mod(np.asarray(angles0, np.float64) - np.asarray(angles1, np.float64), 360.0)
+    bins = np.mod(np.rint(diff / 90.0).astype(np.int64), 4)
+    counts = np.bincount(bins, minlength=4)
+    k = int(np.argmax(counts))
+    return k, float(counts[k] / len(bins))
+
+
+def solve_turns(names: list[str], relations: dict[Pair, tuple[int, float, int]], min_inliers: int,
+                min_agreement: float) -> dict[str, int]:
+    """Quarter turns of each image (``image = np.rot90(upright, k)``) from pairwise relations
+    ``(a, b) -> (k_ab, agreement, inliers)`` meaning ``b ~ np.rot90(a, k_ab)``; see the module docstring."""
+    edges = sorted(((inliers * agreement, a, b, k) for (a, b), (k, agreement, inliers) in relations.items()
+                    if inliers >= min_inliers and agreement >= min_agreement and a in names and b in names),
+                   key=lambda e: (-e[0], e[1], e[2]))
+    parent = {n: n for n in names}
+
+    def root(n: str) -> str:
+        while parent[n] != n:
+            parent[n] = parent[parent[n]]
+            n = parent[n]
+        return n
+
+    tree: dict[str, list[tuple[str, int]]] = {n: [] for n in names}
+    for _, a, b, k in edges:  # Kruskal: the strongest relations that join two groups
+        ra, rb = root(a), root(b)
+        if ra != rb:
+            parent[ra] = rb
+            tree[a].append((b, k))
+            tree[b].append((a, -k))
+    turns: dict[str, int] = {}
+    for start in sorted(names):
+        if start in turns:
+            continue
+        group, stack = {start: 0}, [start]
+        while stack:
+            n = stack.pop()
+            for m, k in tree[n]:
+                if m not in group:
+                    group[m] = (group[n] + k) % 4
+                    stack.append(m)
+        counts = np.bincount(list(group.values()), minlength=4)
+        offset = int(np.argmax(counts))  # the turn most images share is upright
+        turns.update({n: (r - offset) % 4 for n, r in group.items()})
+    return turns
+
+
+def detect(image_dir: Path, names: list[str], pairs: list[Pair], conf: dict) -> dict[str, int]:
+    """Degrees (0, 90, 180, 270) each image is turned by (``conf``: the ``orientation`` section)."""
+    from pipeline.matchers.sift import SiftMatcher
+
+    sift = SiftMatcher(max_size=int(conf["max_size"]), max_keypoints=int(conf["max_keypoints"]), device="cpu")
+    features, scales = {}, {}
+    for name in sorted(names):
+        image = read_image(Path(image_dir) / name)
+        features[name] = sift.extract(image)
+        scales[name] = max(1.0, max(image.shape[:2]) / float(conf["max_size"]))
+    relations: dict[Pair, tuple[int, float, int]] = {}
+    for a, b in pairs:
+        if a not in features or b not in features:
+            continue
+        m = sift.match_features(features[a], features[b], with_indices=True)
+        threshold = float(conf["threshold_px"]) * max(scales[a], scales[b])
+        F, mask = estimate_fundamental(m["keypoints0"], m["keypoints1"], threshold, 0.999, 2000, SEED)
+        if F is None or mask.sum() < 8:
+            continue
+        i0, i1 = m["indices0"][mask], m["indices1"][mask]
+        k, agreement = relative_turns(features[a].angles[i0], features[b].angles[i1])
+        relations[(a, b)] = (k, agreement, int(mask.sum()))
+    turns = solve_turns(sorted(features), relations, int(conf["min_inliers"]), float(conf["min_agreement"]))
+    return {n: 90 * k for n, k in turns.items()}
