@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.disjoint_sets import DisjointSets
 from pipeline.geometry import estimate_fundamental
 from pipeline.images import read_image
 from pipeline.io.pairs_file import Pair
@@ -54,19 +55,10 @@ def solve_turns(names: list[str], relations: dict[Pair, tuple[int, float, int]],
     edges = sorted(((inliers * agreement, a, b, k) for (a, b), (k, agreement, inliers) in relations.items()
                     if inliers >= min_inliers and agreement >= min_agreement and a in names and b in names),
                    key=lambda e: (-e[0], e[1], e[2]))
-    parent = {n: n for n in names}
-
-    def root(n: str) -> str:
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
-
+    sets = DisjointSets(names)
     tree: dict[str, list[tuple[str, int]]] = {n: [] for n in names}
     for _, a, b, k in edges:  # Kruskal: the strongest relations that join two groups
-        ra, rb = root(a), root(b)
-        if ra != rb:
-            parent[ra] = rb
+        if sets.union(a, b):
             tree[a].append((b, k))
             tree[b].append((a, -k))
     turns: dict[str, int] = {}

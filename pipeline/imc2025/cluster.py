@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
+from pipeline.disjoint_sets import DisjointSets
 from pipeline.geometry import Pose
 from pipeline.io.pairs_file import Pair
 from pipeline.metrics.imc2025 import OUTLIERS
@@ -64,20 +65,11 @@ def graph_components(names: Iterable[str], edges: Mapping[Pair, int], min_weight
     """Connected components of the graph on ``names`` with the edges of weight >= ``min_weight``,
     largest first (ties by smallest name); isolated images are components of one."""
     names = sorted(set(names))
-    parent = {n: n for n in names}
-
-    def root(n: str) -> str:
-        while parent[n] != n:
-            parent[n] = parent[parent[n]]
-            n = parent[n]
-        return n
-
+    sets = DisjointSets(names)
     for (a, b), weight in sorted(edges.items()):
-        if weight >= min_weight and a in parent and b in parent:
-            ra, rb = root(a), root(b)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+        if weight >= min_weight and a in sets and b in sets:
+            sets.union(a, b)
     groups: dict[str, list[str]] = {}
     for n in names:
-        groups.setdefault(root(n), []).append(n)
+        groups.setdefault(sets.find(n), []).append(n)
     return _by_size(groups.values())
