@@ -27,7 +27,7 @@ def test_topicfm_runs_every_stage_with_original_pixel_keypoints(topicfm_fixtures
     assert summary.matcher == "topicfm" and summary.matcher_fallback is None
     (res,) = summary.scenes
     assert res.error is None and res.pairs == 6 and res.pairs_matched == 6
-    assert set(res.status) == {"pairs", "matches", "keypoints", "verification", "database", "mapping"}
+    assert set(res.status) == {"pairs", "orientation", "matches", "keypoints", "verification", "database", "mapping"}
     work = tmp_path / "work" / "synthetic" / "box-scene"
     (matches,) = work.glob("matches-topicfm-*.h5")
     w, h = scene.size
