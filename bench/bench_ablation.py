@@ -15,7 +15,7 @@ then ``all`` (every switch).
 Leave-one-scene-out: for each real scene, the variant with the best mean over the *other* real scenes
 (IMC2023 + IMC2024 averaged) is chosen and its score on the held-out scene reported.
 
-    python bench/bench_ablation.py --json /tmp/ablation.json                # real dev scenes + synthetic
+    python bench/bench_ablation.py --json ablation.json                # real dev scenes + synthetic
     python bench/bench_ablation.py --no-synthetic --variants base cameras_auto
 """
 
@@ -36,7 +36,7 @@ if str(REPO) not in sys.path:
 
 from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.reconstruct import run  # noqa: E402
+from pipeline.runner import run  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 
 logger = logging.getLogger("bench_ablation")
@@ -44,13 +44,13 @@ logger = logging.getLogger("bench_ablation")
 DEFAULT_TRAIN = REPO.parent / "shared" / "data" / "imc" / "train"
 BASE = ["cameras.mode=per_image", "cameras.fallback_per_image=false", "mapping.attempts=1",
         "mapping.relaxed_pass=false", "mapping.final_ba=false", "verification.scale_threshold=false",
-        "mapping.merge_models=false", "mapping.principal_point.refine=false"]
+        "mapping.merge_models=false", "mapping.principal_point.mode=centre"]
 SWITCHES = {
     "cameras_auto": ["cameras.mode=auto"],
     "cameras_auto_fallback": ["cameras.mode=auto", "cameras.fallback_per_image=true"],
     # principal-point refinement acts on shared cameras only, so it is measured on top of the line above
     "cameras_auto_fallback_pp": ["cameras.mode=auto", "cameras.fallback_per_image=true",
-                                 "mapping.principal_point.refine=true"],
+                                 "mapping.principal_point.mode=where_determined"],
     "attempts3": ["mapping.attempts=3"],
     "merge_models": ["mapping.merge_models=true"],
     "relaxed_pass": ["mapping.relaxed_pass=true"],

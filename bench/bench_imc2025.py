@@ -6,7 +6,7 @@ the two-view pair sets (``../shared/data/pairs/*/images``) are copied into one I
 nothing); labels come from ``train_labels.csv`` (distractors: ``outliers``, nan poses) and thresholds
 from the ``thresholds`` column of ``train_thresholds.csv``. Then, in one invocation:
 
-* ``ours-whole``: :func:`pipeline.imc2025.run_imc2025` with ``imc2025.split_components=false`` (the dataset
+* ``ours-whole``: :func:`pipeline.runner.run` with ``imc2025.split_components=false`` (the dataset
   mapped as one scene, each model a cluster);
 * ``ours-split``: the same with ``imc2025.split_components=true`` (the default) in a copy of ``ours-whole``'s
   work folder, so the dataset's stages up to verification are reused (its time is the extra cost);
@@ -18,7 +18,7 @@ from the ``thresholds`` column of ``train_thresholds.csv``. Then, in one invocat
 
 Each submission is scored with ``pipeline.evaluate.evaluate(metric="imc2025")``.
 
-    python bench/bench_imc2025.py --json /tmp/bench_imc2025.json
+    python bench/bench_imc2025.py --json bench_imc2025.json
 """
 
 from __future__ import annotations
@@ -45,11 +45,12 @@ from pipeline.atomic import write_csv_atomic  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.images import list_images  # noqa: E402
-from pipeline.imc2025 import OUTLIERS, detect_imc2025, run_imc2025  # noqa: E402
+from pipeline.imc2025 import OUTLIERS, detect_imc2025  # noqa: E402
 from pipeline.imc2025.picture import draw_dataset_graph  # noqa: E402
 from pipeline.imc2025.run import verified_components  # noqa: E402
 from pipeline.imc2025.submission import Assigned, write_imc2025_submission  # noqa: E402
 from pipeline.mapping import load_models, poses_by_name  # noqa: E402
+from pipeline.runner import run  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 from pipeline.synth.imc2025 import IMC2025_LABEL_COLUMNS, IMC2025_THRESHOLD_COLUMNS, NAN_ROTATION, NAN_TRANSLATION  # noqa: E402
 
@@ -156,13 +157,13 @@ def main(argv: list[str] | None = None) -> int:
     subs = {m: work / f"submission-{m}.csv" for m in METHODS}
 
     t0 = time.perf_counter()
-    run_imc2025(work / "data", subs["ours-whole"], config, work / "ours-whole", fresh=True)
+    run(work / "data", subs["ours-whole"], config, work / "ours-whole", fresh=True)
     seconds["ours-whole"] = time.perf_counter() - t0
     if (work / "ours-split").exists():
         shutil.rmtree(work / "ours-split")
     shutil.copytree(work / "ours-whole", work / "ours-split")
     t0 = time.perf_counter()
-    run_imc2025(work / "data", subs["ours-split"], split_config, work / "ours-split")
+    run(work / "data", subs["ours-split"], split_config, work / "ours-split")
     seconds["ours-split"] = time.perf_counter() - t0
     for method, assigned in (("one-cluster", one_cluster(work / "ours-whole", sorted(scene_of))),
                              ("components", components(work / "ours-whole", work / "ours-split", config))):

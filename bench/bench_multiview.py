@@ -150,7 +150,7 @@ def run_colmap(layout, work: Path, seed: int, num_threads: int,
 def run_ours(method: str, root: Path, layout, scenes: list[str] | None, out: Path, work: Path,
              config_path: Path, overrides: list[str]) -> tuple[list[MethodResult], dict]:
     """Our pipeline over every scene (one ``run`` call); one result per scene, and the config used."""
-    from pipeline.reconstruct import run
+    from pipeline.runner import run
 
     config = load_config(str(config_path), overrides)
     t0 = time.perf_counter()
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
             method_results, configs[method] = run_ours(method, root, layout, args.scenes, submission, work / method,
                                                        args.config, overrides)
         elif method == "ours-sift":
-            overrides = ["matcher.name=sift", f"run.seed={args.seed}", f"mapping.seed={args.seed}", *args.overrides]
+            overrides = ["matcher.name=sift", f"run.seed={args.seed}", *args.overrides]
             method_results, configs[method] = run_ours(method, root, layout, args.scenes, submission, work / method,
                                                        args.config, overrides)
         else:

@@ -27,7 +27,7 @@ from pipeline.config import load_config  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io.verified_h5 import read_verified  # noqa: E402
 from pipeline.pairs import select_pairs  # noqa: E402
-from pipeline.reconstruct import run  # noqa: E402
+from pipeline.runner import run  # noqa: E402
 from pipeline.synth import SynthScene, covisible_pairs, make_scene  # noqa: E402
 
 OVERLAPS = (0.1, 0.3, 0.5)

@@ -3,8 +3,9 @@
 # Another config file can start from this one and change a few keys (see fast_cpu.yaml, kaggle.yaml).
 
 pairs:
-  # Strategies, combined by union: exhaustive | retrieval | prematch | topics.
+  # Strategies, combined by union: exhaustive | retrieval | prematch | topics | file.
   strategies: [retrieval]
+  file: null               # strategy file: a pairs list ("name0 name1" per line, e.g. hloc's pairs.txt)
   # Below this many images every pair is matched (exhaustive), whatever `strategies` says.
   exhaustive_below: 20
   retrieval:
@@ -54,6 +55,9 @@ matcher:
     chunk_size: 1024                     # rows per chunk of the memory-bounded coarse matching (same matches)
     allow_pickle: false                  # accept checkpoints that also pickle Python objects; unpickling runs
                                          # code from the file, so only for checkpoints you trust
+  hloc:                     # matcher.name: hloc reads keypoints and matches another tool wrote (pipeline/matchers/hloc.py)
+    features: null          # hloc's features.h5 (keypoints per image)
+    matches: null           # hloc's matches.h5 (matches0 per pair)
   sift:
     max_size: 1600          # images are downscaled so the longest side is at most this
     max_keypoints: 8000
@@ -84,11 +88,11 @@ orientation:
   min_inliers: 20         # a pair says how its images are turned when it has this many verified matches...
   min_agreement: 0.7      # ...and this share of them agree on one quarter turn
 
-merge:
+keypoints:
   # Detector-free (TopicFM) per-pair matches are merged into one keypoint set per image so tracks
   # form across pairs: each image's match positions are snapped to a grid of `cell_px` pixels
   # (original image pixels), and each occupied cell keeps its best-scored position. SIFT keypoints
-  # are shared across pairs already and are not snapped.
+  # are shared across pairs already and are not snapped (the matches file says which).
   cell_px: 1.0
 
 verification:
@@ -116,39 +120,38 @@ mapping:
   method: incremental       # incremental (pycolmap.incremental_mapping) | global (pycolmap.global_mapping)
   min_model_size: 3
   multiple_models: true
-  seed: 0
   num_threads: 1            # 1: byte-identical reruns (COLMAP's multi-threaded bundle adjustment differs by ~1e-15)
   min_num_matches: 15
   init_min_num_inliers: 50  # mapper's minimum inliers for the initial pair
   abs_pose_min_num_inliers: 20
-  ba_refine_principal_point: false  # the mapper refines principal points throughout (COLMAP option; principal_point below is then skipped)
-  attempts: 1               # incremental mappings with seeds seed, seed+1, ...: the best (most registered) is kept
-  merge_models: false       # align other models to the best one (shared images / verified matches), merge, re-triangulate, BA
+  attempts: 1               # incremental mappings with seeds run.seed, run.seed+1, ...: the best is kept
+  merge_models: true        # merge every two models that align (shared images / verified matches): re-triangulate, BA
   merge:
     min_inliers: 12         # correspondences agreeing with the similarity, and tracks spanning both parts, for a merge
     max_relative_error: 0.05  # alignment error allowed, as a share of the point's depth
-    min_num_matches: 8      # verified pairs with at least this many inliers make tracks when the merged model is triangulated
-  relaxed_pass: false       # register leftover images into the best model with the relaxed thresholds below
-  relaxed:                  # (this also merges models that connect to the best one)
-    min_num_matches: 8      # only matters below verification.min_inliers (weaker pairs are not in the database)
+  relaxed_pass: true        # then register leftover images into the best model with the relaxed thresholds below: it puts
+                            # the rendered 16-view turntable rings, which the mapper leaves in pieces, in one model
+                            # (bench/README.md, bench_fragments.py). It also registers images through links the merge
+                            # rejects (tests/test_mapping_robust.py), so the IMC2025 profile turns it off
+  relaxed:                  # (this also merges models that connect to the best one; every verified pair is used)
     abs_pose_min_num_inliers: 10
     abs_pose_min_inlier_ratio: 0.1
     abs_pose_max_error: 16.0
     max_reg_trials: 6
-  final_ba: false           # one more global bundle adjustment of the best model
-  principal_point:          # last, per model: refine the principal point of each shared camera where the model
-                            # determines it (pipeline/principal_point.py); other cameras keep the image centre
-    refine: true            # false: every principal point stays at the centre (COLMAP's default)
+  final_ba: true            # then one more global bundle adjustment of the best model
+  principal_point:          # principal points: centre (COLMAP's default: every one stays at the image centre) |
+    mode: where_determined  # where_determined (last, per model, each shared camera's is refined where the model
+                            # determines it, pipeline/principal_point.py; the others keep the centre) | always (the
+                            # mapper and every bundle adjustment refine all of them: COLMAP's ba_refine_principal_point)
     max_sigma: 0.005        # refined only if its BA-covariance 1-sigma (1 px keypoint noise, worst direction) is
                             # at most this share of the longest side (dev: Strecha 0.09%, templeSparseRing 2.75%)
     min_images: 3           # cameras shared by fewer registered images keep the centre
 
 imc2025:
   # IMC2025 flat folders (DIR/{train,test}/<dataset>/*, scenes and outlier images mixed): each dataset is
-  # reconstructed as one scene with mapping.multiple_models true and pairs.retrieval.connect false (set
-  # by the run); every model is a cluster (an image in several models goes to the largest), the other
-  # images are outliers.
-  min_model_size: 3         # mapping.min_model_size for IMC2025 datasets (smallest model the mapper keeps)
+  # reconstructed as one scene with configs/profiles/imc2025.yaml laid over this config (several models kept,
+  # pairs.retrieval.connect false); every model is a cluster (an image in several models goes to the largest),
+  # the other images are outliers.
   min_cluster_size: 3       # clusters with fewer images are written as outliers
   split_components: true    # map each connected component of the verified pair graph (pairs with at least
                             # mapping.min_num_matches inliers) on its own, so no weak link joins two places, with
@@ -168,6 +171,12 @@ run:
     gpus_per_worker: 0.0  # GPUs reserved per actor (1.0: one GPU each; 0: CPU matching)
     cpus_per_worker: 1.0  # CPUs reserved per actor; also its torch/OpenCV thread count (at least 1)
     parallel_scenes: false  # with several scenes: the stages after matching run as Ray tasks, one scene each
+    ship_images: false    # true: the driver reads each image once and sends it to the actors (no shared storage)
+    chunk_pairs: 16       # consecutive pairs an actor takes at a time (they share images: fewer decodes)
+    inflight_per_worker: 4  # calls queued per actor
+    max_restarts: 3       # a dead actor is replaced at most this many times per worker
+    start_timeout_s: 600  # the actors must be up by then
+    stall_timeout_s: 3600 # no pair coming back for this long is an error
 
 fmatrix:
   # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.

@@ -24,16 +24,18 @@ NOTEBOOK = Path(__file__).resolve().with_name("kaggle_submission.ipynb")
 INTRO = """\
 # TopicFM + COLMAP: Image Matching Challenge submission
 
-Runs the `topicfm-sfm-pipeline` package scene by scene, stage by stage: pairs -> matches (with a
-picture of one pair, and TopicFM's topics when TopicFM is used) -> full reconstruction under a time
-budget -> camera plots -> a validated `submission.csv`. The submission is rewritten after every
-scene with fallback rows for scenes not done, so a valid file exists even if a scene fails or the
-notebook is stopped.
+Runs the `topicfm-sfm-pipeline` package on the competition data (IMC2023, IMC2024 or IMC2025), scene by
+scene (IMC2025: dataset by dataset), stage by stage: pairs -> matches (with a picture of one pair, and
+TopicFM's topics when TopicFM is used) -> full reconstruction under a time budget -> camera plots (or
+cluster graphs) -> a validated `submission.csv`. The submission is rewritten after every scene with
+earlier or fallback rows for the ones not done, so a valid file exists even if a scene fails or the
+notebook is stopped; the budget gives every scene its share of the time and cuts it short at its end.
 
 Attach as Kaggle inputs: the competition data, the wheelhouse dataset (built with
-`notebooks/build_wheelhouse.sh`) and a dataset holding `topicfm_fast.ckpt` (or `topicfm_plus.ckpt`).
-Without weights the run falls back to SIFT with a loud warning. Every path and switch is in the next
-cell; locally, override them with `PIPELINE_*` environment variables."""
+`notebooks/build_wheelhouse.sh`) and TopicFM weights (`topicfm_fast` or `topicfm_plus`, `.ckpt` or
+`.safetensors`, as a dataset or a Kaggle Model: they are found anywhere under `/kaggle/input`). Without
+weights the run falls back to SIFT with a loud warning. Every path and switch is in the next cell;
+locally, override them with `PIPELINE_*` environment variables."""
 
 PARAMETERS = '''\
 # Parameters: every path and switch. Kaggle defaults; PIPELINE_* environment variables override them.
@@ -48,10 +50,9 @@ KAGGLE_INPUT = Path(os.environ.get("PIPELINE_KAGGLE_INPUT", "/kaggle/input"))
 DATA = os.environ.get("PIPELINE_DATA") or next(
     (str(p.parent) for p in sorted(KAGGLE_INPUT.glob("image-matching-challenge-*/sample_submission.csv"))), ""
 )
-# TopicFM checkpoint: the first topicfm*.ckpt one or two folders deep in the inputs ("" -> SIFT fallback).
-WEIGHTS = os.environ.get("PIPELINE_WEIGHTS") or next(
-    (str(p) for pattern in ("*/topicfm*.ckpt", "*/*/topicfm*.ckpt") for p in sorted(KAGGLE_INPUT.glob(pattern))), ""
-)
+# TopicFM weights: "" finds them under KAGGLE_INPUT (datasets and Kaggle Models; the rule is printed below).
+WEIGHTS = os.environ.get("PIPELINE_WEIGHTS", "")
+VARIANT = os.environ.get("PIPELINE_VARIANT", "fast")  # fast | plus: which TopicFM to prefer when both are attached
 # Offline wheels of the package and its dependencies (a Kaggle dataset); absent locally.
 WHEELS = Path(os.environ.get("PIPELINE_WHEELS", str(KAGGLE_INPUT / "topicfm-sfm-wheelhouse")))
 # A source checkout to import instead of installing (local runs); "" on Kaggle.
@@ -67,12 +68,13 @@ OUT = Path(os.environ.get("PIPELINE_OUT", "/kaggle/working/submission.csv"))
 PICTURES = Path(os.environ.get("PIPELINE_PICTURES", str(OUT.parent / "pictures")))
 BUDGET_HOURS = float(os.environ.get("PIPELINE_BUDGET_HOURS", "8.5"))  # Kaggle's limit is 9 h: keep a margin
 
-print(f"data: {DATA or 'NOT FOUND'}\\nweights: {WEIGHTS or 'none (SIFT fallback)'}\\nconfig: {CONFIG}")
-print(f"work: {WORK}\\nout: {OUT}\\nbudget: {BUDGET_HOURS} h\\nwheels: {WHEELS} ({'found' if WHEELS.is_dir() else 'absent'})")
+print(f"data: {DATA or 'NOT FOUND'}\\nconfig: {CONFIG}\\nwork: {WORK}\\nout: {OUT}\\nbudget: {BUDGET_HOURS} h")
+print(f"wheels: {WHEELS} ({'found' if WHEELS.is_dir() else 'absent'})")
 '''
 
 INSTALL = '''\
-# Offline install from the attached wheelhouse; locally, import the checkout (or an installed package).
+# Offline install from the attached wheelhouse (it keeps Kaggle's torch and OpenCV); locally, import the checkout.
+# Then the weights the run uses and what it runs on.
 import importlib
 import subprocess
 import sys
@@ -87,68 +89,77 @@ elif REPO:
     sys.path.insert(0, str(Path(REPO).resolve()))
 
 import pipeline
+from pipeline import hardware
+from pipeline.topicfm.discovery import discover
 
 print("pipeline from", pipeline.__file__)
+found = None if WEIGHTS else discover([KAGGLE_INPUT], VARIANT)
+weights = Path(WEIGHTS) if WEIGHTS else found.path
+print(f"TopicFM weights: {WEIGHTS} (PIPELINE_WEIGHTS)" if WEIGHTS else found.describe())
+print("hardware:", hardware.describe())
 '''
 
 SETUP = '''\
-# Logging (progress goes to the cell output), the config, and the scenes found in the data.
+# Logging (progress goes to the cell output), the config, the scenes found, and how the matching is spread.
+import pycolmap
 from IPython.display import Image, Markdown, display
 
 from pipeline.budget import TimeBudget
 from pipeline.cli import setup_logging
 from pipeline.config import load_config
-from pipeline.imc2025.layout import detect_imc2025
 from pipeline.imc2025.picture import draw_dataset_graph
-from pipeline.imc2025.run import report, run_imc2025
-from pipeline.layout import detect_layout, imc2025_split, read_sample_submission
-from pipeline.reconstruct import run
-from pipeline.visualize import draw_scene_pair, plot_cameras
+from pipeline.mapping import load_models
+from pipeline.runner import plan_run, run
+from pipeline.visualize import draw_scene_pair, plot_cameras, plot_model_3d
 
 setup_logging()
 if not DATA:
     raise FileNotFoundError(f"no image-matching-challenge-* folder with a sample_submission.csv under {KAGGLE_INPUT}; set PIPELINE_DATA")
-overrides = ([f"matcher.name={MATCHER}"] if MATCHER else []) + ([f"matcher.topicfm.weights={WEIGHTS}"] if WEIGHTS else []) + OVERRIDES
-config = load_config(CONFIG, overrides)
-IMC2025 = imc2025_split(DATA, None) is not None  # flat mixed folders: scenes are found by clustering
-layout = detect_imc2025(DATA) if IMC2025 else detect_layout(DATA)
+overrides = ([f"matcher.name={MATCHER}"] if MATCHER else []) + ([f"matcher.topicfm.weights={weights}"] if weights else [])
+if weights and not WEIGHTS and found.variant:
+    overrides.append(f"matcher.topicfm.variant={found.variant}")
+gpus = hardware.cuda_count()
+if gpus >= 2 and hardware.ray_available():  # one matcher actor per GPU
+    overrides += ["run.executor=ray", f"run.ray.num_workers={gpus}", "run.ray.gpus_per_worker=1"]
+    print(f"{gpus} GPUs: matching on Ray, one actor per GPU")
+elif gpus >= 2:
+    print(f"{gpus} GPUs but Ray is not installed (wheelhouse built without WITH_RAY=1): matching uses one GPU")
+else:
+    print("matching on", "the GPU" if gpus else "the CPU")
+config = load_config(CONFIG, overrides + OVERRIDES)
+plan = plan_run(DATA, WORK)
+IMC2025 = plan.kind == "imc2025"  # flat mixed folders: scenes are found by clustering
 PICTURES.mkdir(parents=True, exist_ok=True)
-print(layout.describe())
-print("matcher:", config["matcher"]["name"], "| overrides:", overrides)
+print(plan.describe)
+print("matcher:", config["matcher"]["name"], "| overrides:", overrides + OVERRIDES)
 '''
 
 PAIRS_MD = """\
 ## 1. Pairs
-Pair selection for every scene (cheap). This run also writes `submission.csv` with fallback rows for
-every image, so a valid file exists from here on."""
+Pair selection for every scene (IMC2025: dataset), cheap. This run also writes `submission.csv` with
+fallback rows for every image, so a valid file exists from here on."""
 
 PAIRS = '''\
-if IMC2025:
-    print("IMC2025: each dataset's pairs come from retrieval over the whole folder, in the full run below")
-else:
-    pairs_run = run(DATA, OUT, config, WORK, stop_after="pairs")
-    display(Markdown("\\n".join(
-        ["| scene | images | pairs | status |", "|---|---|---|---|"]
-        + [f"| {s.key} | {s.images} | {s.pairs} | {s.status.get('pairs', s.error or '; '.join(s.problems))} |"
-           for s in pairs_run.scenes]
-    )))
+pairs_run = run(DATA, OUT, config, WORK, stop_after="pairs")
+pair_counts = [(u.key, u.images, (u.scenes[0].pairs if IMC2025 and u.scenes else getattr(u, "pairs", 0))) for u in pairs_run.units]
+display(Markdown("\\n".join(["| scene | images | pairs |", "|---|---|---|"] + [f"| {k} | {n} | {p} |" for k, n, p in pair_counts])))
 '''
 
 MATCHES_MD = """\
 ## 2. Matches of one pair
-Matching for the first scene only (its matches are reused by the full run below), and a picture of
-its pair with the most matches."""
+Matching for the first scene (IMC2025: dataset) only (its matches are reused by the full run below),
+and a picture of its pair with the most matches."""
 
 MATCHES = '''\
-demo = None if IMC2025 else next((s for s in layout.scenes if s.image_dir.is_dir() and len(s.names) >= 2), None)
+demo = next((u for u in plan.units if u.image_dir.is_dir() and len(u.names) >= 2), None)
 demo_run, demo_pair = None, None
 if demo is None:
     print("no scene with two images: nothing to match")
 else:
     demo_run = run(DATA, WORK / "demo-submission.csv", config, WORK, scenes=[demo.key], stop_after="matches")
-    demo_pair, n_matches = draw_scene_pair(demo.image_dir, WORK / demo.dataset / demo.scene, PICTURES / "matches.png")
-    print(f"{demo.key}: matcher {demo_run.matcher}, {demo_run.scenes[0].pairs_matched} pairs matched; "
-          f"drawn {demo_pair} ({n_matches} matches)")
+    demo_work = demo.folder / "all" if IMC2025 else demo.folder
+    demo_pair, n_matches = draw_scene_pair(demo.image_dir, demo_work, PICTURES / "matches.png")
+    print(f"{demo.key}: matcher {demo_run.matcher}; drawn {demo_pair} ({n_matches} matches)")
     display(Image(filename=str(PICTURES / "matches.png")))
 '''
 
@@ -170,45 +181,49 @@ elif demo_run is not None:
 
 RUN_MD = """\
 ## 3. Full reconstruction under the time budget
-Every scene, every stage (cached stages are reused). The budget gives each scene its share of the
-time left; a scene that would overrun it gets lower resolution / fewer keypoints and pairs, and when
-nearly out of time the cheapest config (low-resolution SIFT). Decisions are logged and tabulated."""
+Every scene (IMC2025: dataset), every stage (cached stages are reused). The budget gives each its
+share of the time left; one that would overrun it gets lower resolution / fewer keypoints and pairs,
+and when nearly out of time the cheapest config (low-resolution SIFT); at the end of its share its
+matching, verification and mapping stop with what they have. Decisions are logged and tabulated; the
+scores are printed when the data has labels."""
 
 RUN = '''\
-if IMC2025:  # every dataset clustered into scenes and outliers (no per-scene budget: one scene per dataset)
-    summary = run_imc2025(DATA, OUT, config, WORK)
-    display(Markdown(report(summary, DATA)))
-else:
-    seconds_left = BUDGET_HOURS * 3600 - (time.monotonic() - NOTEBOOK_START)
-    budget = TimeBudget(seconds_left, {s.key: len(s.names) for s in layout.scenes})
-    if demo_run is not None:
-        budget.record(demo.key, demo_run.total_time)  # its matching was done above: count it in the measured rate
-    summary = run(DATA, OUT, config, WORK, plan=budget.plan)
-    display(Markdown(summary.table()))
-    display(Markdown(budget.table()))
-    print(f"{sum(s.registered for s in summary.scenes)}/{sum(s.images for s in summary.scenes)} images registered "
-          f"in {summary.total_time:.0f}s")
-if summary.matcher_fallback:
-    print("NOTE:", summary.matcher_fallback)
+seconds_left = BUDGET_HOURS * 3600 - (time.monotonic() - NOTEBOOK_START)
+budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units})
+if demo_run is not None:
+    budget.record(demo.key, demo_run.total_time)  # its matching was done above: count it in the measured rate
+summary = run(DATA, OUT, config, WORK, budget=budget)
+display(Markdown(summary.report()))
+print(f"{summary.total_time:.0f}s; notebook at {time.monotonic() - NOTEBOOK_START:.0f}s of {BUDGET_HOURS * 3600:.0f}s")
 '''
 
 CAMERAS_MD = """\
-## 4. Reconstructed cameras
-Top-down view (perpendicular to the cameras' mean up direction) of the camera centres and viewing
-directions of each scene's best model."""
+## 4. Reconstructed cameras and points
+Per scene, a top-down view of the best model's camera centres and viewing directions, then a 3D view of
+its cameras (frusta) and sparse points; for IMC2025, each dataset's verified pair graph coloured by
+cluster, then a 3D view of every cluster's model."""
 
 CAMERAS = '''\
 if IMC2025:  # the verified pair graph of each dataset, coloured by cluster (outliers grey)
-    for d in summary.datasets:
+    for d in summary.units:
         if d.clustering is not None:
             picture = PICTURES / f"clusters-{d.dataset}.png"
             draw_dataset_graph(WORK / d.dataset, d.clustering.labels(), picture)
             display(Image(filename=str(picture)))
+        for run_ in d.scenes:  # the whole folder and, split by components, each component: one model per cluster
+            if run_.model_dir:
+                for k, rec in sorted(load_models(Path(run_.model_dir).parent).items()):
+                    picture = PICTURES / f"model3d-{run_.key.replace('/', '-')}-{k}.png"
+                    plot_model_3d(rec, picture, title=f"{run_.key} model {k}: {rec.num_reg_images()} cameras")
+                    display(Image(filename=str(picture)))
 else:
-    for res in summary.scenes:
+    for res in summary.units:
         if res.poses:
             picture = PICTURES / f"cameras-{res.key.replace('/', '-')}.png"
             plot_cameras(res.poses, picture, title=f"{res.key}: {res.registered}/{res.images} registered")
+            display(Image(filename=str(picture)))
+            picture = PICTURES / f"model3d-{res.key.replace('/', '-')}.png"
+            plot_model_3d(pycolmap.Reconstruction(res.model_dir), picture, title=f"{res.key}: cameras and points")
             display(Image(filename=str(picture)))
         else:
             print(f"{res.key}: no model ({res.error or '; '.join(res.problems) or 'no registered images'})")
@@ -222,15 +237,10 @@ Every row of `sample_submission.csv` must be present with a 3x3 rotation and a 3
 VALIDATE = '''\
 import csv
 
-if IMC2025:
-    key_columns = ("image_id", "dataset", "image")
-    expected = [(r.image_id, r.dataset, r.image) for r in layout.rows]
-else:
-    key_columns = ("image_path", "dataset", "scene")
-    expected = (
-        read_sample_submission(layout.sample_submission) if layout.sample_submission
-        else [(r.image_path, r.dataset, r.scene) for r in layout.rows]
-    )
+sample = Path(DATA) / "sample_submission.csv"
+key_columns = ("image_id", "dataset", "image") if IMC2025 else ("image_path", "dataset", "scene")
+with open(sample, newline="", encoding="utf-8-sig") as fh:
+    expected = [tuple(r[c] for c in key_columns) for r in csv.DictReader(fh)]
 with open(OUT, newline="", encoding="utf-8") as fh:
     written = {tuple(r[c] for c in key_columns): r for r in csv.DictReader(fh)}
 missing = [key for key in expected if key not in written]
@@ -241,6 +251,7 @@ malformed = [
 assert not missing, f"{len(missing)} sample_submission rows missing from {OUT}, e.g. {missing[:3]}"
 assert not malformed, f"{len(malformed)} malformed rows in {OUT}, e.g. {malformed[:3]}"
 print(f"{OUT}: all {len(expected)} rows present and well-formed")
+print(f"notebook done at {time.monotonic() - NOTEBOOK_START:.0f}s of a {BUDGET_HOURS * 3600:.0f}s budget")
 '''
 
 

@@ -11,7 +11,8 @@
 # OUT_DIR receives:
 #   * topicfm_sfm_pipeline-<version>-py3-none-any.whl   the project (pip wheel . --no-deps)
 #   * wheels of the runtime dependencies of pyproject.toml for Kaggle's interpreter and platform
-#     (pip download --only-binary=:all:), torch excluded by default: Kaggle images ship a CUDA torch
+#     (pip download --only-binary=:all:), torch excluded by default: Kaggle images ship a CUDA torch; OpenCV
+#     is no dependency (Kaggle's opencv-python stays the one cv2); the "ray" extra only with WITH_RAY=1
 #   * configs/*.yaml copied flat next to the wheels (the wheel does not contain configs/); the
 #     notebook's CONFIG defaults to <wheelhouse>/kaggle.yaml
 #
@@ -19,6 +20,8 @@
 #   PYTHON_VERSION  interpreter of the Kaggle image (default 3.11)
 #   PLATFORMS       wheel platform tags accepted (default "manylinux2014_x86_64 manylinux_2_28_x86_64")
 #   WITH_TORCH=1    also download torch (large; only if the Kaggle image's torch is unsuitable)
+#   WITH_RAY=1      also download ray (the "ray" extra: matching on Ray, one actor per GPU on a 2-GPU session)
+#   WITH_OPENCV=1   also download opencv-python-headless (the "opencv" extra: for an image without OpenCV)
 #   DRY_RUN=1       build the project wheel and the configs, print the download command instead of running it
 set -euo pipefail
 
@@ -27,6 +30,8 @@ OUT="$(mkdir -p "${1:-$REPO/wheelhouse}" && cd "${1:-$REPO/wheelhouse}" && pwd)"
 PYTHON_VERSION="${PYTHON_VERSION:-3.11}"
 PLATFORMS="${PLATFORMS:-manylinux2014_x86_64 manylinux_2_28_x86_64}"
 WITH_TORCH="${WITH_TORCH:-0}"
+WITH_RAY="${WITH_RAY:-0}"
+WITH_OPENCV="${WITH_OPENCV:-0}"
 DRY_RUN="${DRY_RUN:-0}"
 PYTHON="${PYTHON:-python3}"
 
@@ -35,13 +40,17 @@ echo "wheelhouse: $OUT"
 cp "$REPO"/configs/*.yaml "$OUT/"
 
 requirements="$OUT/requirements-kaggle.txt"
-"$PYTHON" - "$REPO/pyproject.toml" "$WITH_TORCH" > "$requirements" <<'PY'
+"$PYTHON" - "$REPO/pyproject.toml" "$WITH_TORCH" "$WITH_RAY" "$WITH_OPENCV" > "$requirements" <<'PY'
 import re
 import sys
 import tomllib
 
 with open(sys.argv[1], "rb") as fh:
-    dependencies = tomllib.load(fh)["project"]["dependencies"]
+    project = tomllib.load(fh)["project"]
+dependencies = list(project["dependencies"])
+for extra, flag in (("ray", sys.argv[3]), ("opencv", sys.argv[4])):
+    if flag == "1":
+        dependencies += project["optional-dependencies"][extra]
 for dep in dependencies:
     name = re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0].lower()
     if name == "torch" and sys.argv[2] != "1":

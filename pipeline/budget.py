@@ -1,7 +1,8 @@
 """A time budget for a whole run: each scene gets its share of the time left, and a scene that would
 overrun its share is reconstructed with a cheaper config instead of eating later scenes' time.
 
-Pass ``TimeBudget.plan`` as ``run(..., plan=budget.plan)``. Before each scene it
+Pass it as ``pipeline.runner.run(..., budget=budget)``; it serves scenes and IMC2025 datasets alike (a
+unit: anything with a ``key`` and its image ``names``). Before each unit it
 
 * measures how long the previous scene took (elapsed time between two ``plan`` calls), as seconds
   per unit of work, where a scene's work is its expected number of pairs plus its images;
@@ -164,7 +165,8 @@ class TimeBudget:
         self._current = None
 
     def plan(self, scene: SceneInput, config: dict, elapsed: float) -> dict:
-        """The config for ``scene`` given ``elapsed`` seconds since the run started (see the module docstring)."""
+        """The config for ``scene`` (a scene or an IMC2025 dataset: its ``key`` and ``names``) given ``elapsed``
+        seconds since the run started (see the module docstring); ``decisions[-1].share`` is its time."""
         self._finish_current(elapsed)
         self.images.setdefault(scene.key, len(scene.names))
         pairs_conf = config["pairs"]

@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
     "evaluate": ("pipeline.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),
     "pairs": ("pipeline.pairs", "select image pairs for one folder of images (exhaustive / retrieval / ...)"),
+    "export": ("pipeline.export", "a scene's keypoints and matches as hloc's features.h5 / matches.h5 / pairs.txt"),
 }
 
 

@@ -32,9 +32,9 @@ MAX_COUNT = 10_000_000
 MAX_SIDE = 1 << 15
 MAX_ITERS = 100_000_000
 MAX_THREADS = 1024
-MATCHERS = ("topicfm", "sift")
+MATCHERS = ("topicfm", "sift", "hloc")
 CAMERA_MODES = ("auto", "per_size", "per_image")
-PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics")
+PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics", "file")
 
 
 class ConfigError(ValueError):
@@ -81,6 +81,7 @@ SCHEMA: dict[str, Spec] = {
     "pairs.prematch.threshold_px": _num(1e-6),
     "pairs.prematch.max_iters": _int(1, MAX_ITERS),
     "pairs.topics.top_k": _int(1, MAX_COUNT),
+    "pairs.file": PATH,
     "matcher.name": Spec(str, choices=MATCHERS),
     "matcher.topicfm.weights": PATH,
     "matcher.topicfm.variant": Spec(str, choices=("fast", "plus")),
@@ -91,6 +92,8 @@ SCHEMA: dict[str, Spec] = {
     "matcher.topicfm.chunk_size": _int(1, MAX_COUNT),
     "matcher.topicfm.allow_pickle": BOOL,
     "matcher.topicfm.precision": Spec(str, choices=("auto", "fp32", "fp16", "bf16")),
+    "matcher.hloc.features": PATH,
+    "matcher.hloc.matches": PATH,
     "matcher.sift.max_size": _int(32, MAX_SIDE, nullable=True),
     "matcher.sift.max_keypoints": _int(1, MAX_COUNT),
     "matcher.sift.root_sift": BOOL,
@@ -107,7 +110,7 @@ SCHEMA: dict[str, Spec] = {
     "orientation.threshold_px": _num(1e-6),
     "orientation.min_inliers": _int(8, MAX_COUNT),
     "orientation.min_agreement": _num(0.25, 1.0),
-    "merge.cell_px": _num(1e-6),
+    "keypoints.cell_px": _num(1e-6),
     "verification.threshold_px": _num(1e-6),
     "verification.scale_threshold": BOOL,
     "verification.confidence": _num(0.0, 1.0),
@@ -121,28 +124,23 @@ SCHEMA: dict[str, Spec] = {
     "mapping.method": Spec(str, choices=("incremental", "global")),
     "mapping.min_model_size": _int(2, MAX_COUNT),
     "mapping.multiple_models": BOOL,
-    "mapping.seed": _int(0, MAX_SEED),
     "mapping.num_threads": _int(-1, MAX_THREADS),
     "mapping.min_num_matches": _int(1, MAX_COUNT),
     "mapping.init_min_num_inliers": _int(1, MAX_COUNT),
     "mapping.abs_pose_min_num_inliers": _int(1, MAX_COUNT),
-    "mapping.ba_refine_principal_point": BOOL,
     "mapping.attempts": _int(1, 20),
     "mapping.merge_models": BOOL,
     "mapping.merge.min_inliers": _int(3, MAX_COUNT),
     "mapping.merge.max_relative_error": _num(0.0001, 1.0),
-    "mapping.merge.min_num_matches": _int(1, MAX_COUNT),
     "mapping.relaxed_pass": BOOL,
-    "mapping.relaxed.min_num_matches": _int(1, MAX_COUNT),
     "mapping.relaxed.abs_pose_min_num_inliers": _int(3, MAX_COUNT),
     "mapping.relaxed.abs_pose_min_inlier_ratio": _num(0.0, 1.0),
     "mapping.relaxed.abs_pose_max_error": _num(0.1),
     "mapping.relaxed.max_reg_trials": _int(1, 1000),
     "mapping.final_ba": BOOL,
-    "mapping.principal_point.refine": BOOL,
+    "mapping.principal_point.mode": Spec(str, choices=("centre", "where_determined", "always")),
     "mapping.principal_point.max_sigma": _num(0.0, 1.0),
     "mapping.principal_point.min_images": _int(2, MAX_COUNT),
-    "imc2025.min_model_size": _int(2, MAX_COUNT),
     "imc2025.min_cluster_size": _int(1, MAX_COUNT),
     "imc2025.split_components": BOOL,
     "run.seed": _int(0, MAX_SEED),
@@ -154,6 +152,12 @@ SCHEMA: dict[str, Spec] = {
     "run.ray.gpus_per_worker": _num(0.0),
     "run.ray.parallel_scenes": BOOL,
     "run.ray.cpus_per_worker": _num(0.0),
+    "run.ray.ship_images": BOOL,
+    "run.ray.chunk_pairs": _int(1, MAX_COUNT),
+    "run.ray.inflight_per_worker": _int(1, 1024),
+    "run.ray.max_restarts": _int(0, 1000),
+    "run.ray.start_timeout_s": _num(1.0, 7 * 24 * 3600.0),
+    "run.ray.stall_timeout_s": _num(1.0, 7 * 24 * 3600.0),
     "fmatrix.threshold_px": _num(1e-6),
     "fmatrix.confidence": _num(0.0, 1.0),
     "fmatrix.max_iters": _int(1, MAX_ITERS),
@@ -164,7 +168,48 @@ SCHEMA: dict[str, Spec] = {
 RETIRED: dict[str, str] = {
     "matcher.topicfm.fp16": "use matcher.topicfm.precision (auto | fp32 | fp16 | bf16; auto picks fp16 on GPUs with "
                             "tensor cores)",
+    "merge.cell_px": "renamed keypoints.cell_px (the keypoints stage's merge grid; mapping.merge is model merging)",
+    "mapping.seed": "use run.seed (one seed for the whole run)",
+    "mapping.ba_refine_principal_point": "use mapping.principal_point.mode: always",
+    "mapping.principal_point.refine": "use mapping.principal_point.mode (centre | where_determined | always)",
+    "mapping.merge.min_num_matches": "removed: merging uses every verified pair of the database "
+                                     "(verification.min_inliers decides which pairs are there)",
+    "mapping.relaxed.min_num_matches": "removed: the relaxed pass uses every verified pair of the database "
+                                       "(verification.min_inliers decides which pairs are there)",
+    "imc2025.min_model_size": "use mapping.min_model_size (configs/profiles/imc2025.yaml sets it for IMC2025 datasets)",
 }
+
+
+PROFILE_DIR = CONFIG_DIR / "profiles"
+
+
+def profile(name: str) -> dict:
+    """The settings ``configs/profiles/<name>.yaml`` lays over a config (e.g. ``imc2025`` for IMC2025
+    datasets), checked against the schema (a key it names must exist, with a value it allows)."""
+    data = _read_yaml(PROFILE_DIR / f"{name}.yaml")
+    for key in leaf_keys(data):
+        if key not in SCHEMA:
+            raise ConfigError(f"{PROFILE_DIR / (name + '.yaml')}: unknown config key {key}")
+        node = data
+        *parents, last = key.split(".")
+        for part in parents:
+            node = node[part]
+        node[last] = check_value(key, node[last], SCHEMA[key])
+    return data
+
+
+def overlay_profile(config: dict, name: str) -> dict:
+    """``config`` with the values of profile ``name`` on every key the config leaves at its default."""
+    out = copy.deepcopy(config)
+    values = profile(name)
+    for key in leaf_keys(values):
+        *parents, last = key.split(".")
+        node, given, default = out, values, defaults()
+        for part in parents:
+            node, given, default = node[part], given[part], default[part]
+        if node[last] == default[last]:
+            node[last] = given[last]
+    return out
 
 
 def deep_merge(base: dict, override: dict) -> dict:

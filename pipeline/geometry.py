@@ -18,14 +18,19 @@ _PIXEL_SHIFT_INV = np.linalg.inv(PIXEL_SHIFT)
 def estimate_fundamental(
     pts0: np.ndarray, pts1: np.ndarray, threshold_px: float, confidence: float, max_iters: int, seed: int = 0
 ) -> tuple[np.ndarray | None, np.ndarray]:
-    """MAGSAC (OpenCV ``USAC_MAGSAC``) fundamental matrix; return (F or None, boolean inlier mask)."""
+    """MAGSAC (OpenCV ``USAC_MAGSAC``) fundamental matrix; return (F or None, boolean inlier mask).
+
+    OpenCV's USAC draws its samples from a generator of its own with a fixed state (``cv2.setRNGSeed``
+    does not reach it), so its result depends only on the order of the matches. ``seed`` 0 keeps the
+    order given; another seed shuffles the matches by a seeded permutation first (the mask is returned
+    in the order given), which is what makes ``run.seed`` draw other samples."""
     mask = np.zeros(len(pts0), dtype=bool)
     if len(pts0) < 8:
         return None, mask
-    cv2.setRNGSeed(seed)
+    order = np.random.default_rng(seed).permutation(len(pts0)) if seed else np.arange(len(pts0))
     F, inl = cv2.findFundamentalMat(
-        np.ascontiguousarray(pts0, dtype=np.float64),
-        np.ascontiguousarray(pts1, dtype=np.float64),
+        np.ascontiguousarray(np.asarray(pts0)[order], dtype=np.float64),
+        np.ascontiguousarray(np.asarray(pts1)[order], dtype=np.float64),
         cv2.USAC_MAGSAC,
         float(threshold_px),
         float(confidence),
@@ -33,7 +38,8 @@ def estimate_fundamental(
     )
     if F is None or F.shape != (3, 3) or inl is None:
         return None, mask
-    return F, inl.ravel().astype(bool)
+    mask[order] = inl.ravel().astype(bool)
+    return F, mask
 
 
 def shift_fundamental(F: np.ndarray) -> np.ndarray:

@@ -113,9 +113,9 @@ _LOGGED: set[str] = set()
 @contextlib.contextmanager
 def forced(**values: Any) -> Iterator[None]:
     """Pretend this machine has the given capabilities inside the block (for tests): ``cpu`` (CpuInfo),
-    ``cuda`` (CudaInfo or None), ``bf16_convolution``, ``fused_conv_gelu``, ``bf16_products_faster``,
+    ``cuda`` (CudaInfo or None), ``cuda_count``, ``bf16_convolution``, ``fused_conv_gelu``, ``bf16_products_faster``,
     ``cuda_fp16_faster`` (bools)."""
-    unknown = set(values) - {"cpu", "cuda", "bf16_convolution", "fused_conv_gelu", "bf16_products_faster",
+    unknown = set(values) - {"cpu", "cuda", "cuda_count", "bf16_convolution", "fused_conv_gelu", "bf16_products_faster",
                              "cuda_fp16_faster"}
     if unknown:
         raise TypeError(f"unknown capabilities {sorted(unknown)}")
@@ -173,6 +173,22 @@ def _detected_cuda() -> CudaInfo | None:
 def cuda() -> CudaInfo | None:
     """The first CUDA device, or None without one (or the forced value)."""
     return _FORCED["cuda"] if "cuda" in _FORCED else _detected_cuda()
+
+
+def cuda_count() -> int:
+    """Number of CUDA devices (0 without CUDA)."""
+    if "cuda" in _FORCED:
+        return int(_FORCED.get("cuda_count", 1 if _FORCED["cuda"] is not None else 0))
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def ray_available() -> bool:
+    """Whether Ray (the optional ``ray`` extra) is installed."""
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
 
 
 def _runs(fn: Callable[[], object]) -> bool:

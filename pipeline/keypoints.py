@@ -3,7 +3,9 @@
 Detector-free matchers (TopicFM) give each pair its own keypoint positions. Every position an image
 takes part in is snapped to a grid of ``cell_px`` original-image pixels; each occupied cell becomes
 one keypoint, placed at the best-scored position that fell in it. Each pair's matches then become
-index pairs into those keypoint sets, kept one-to-one (best score first). Detector-based matchers
+index pairs into those keypoint sets, kept one-to-one (best score first) and ordered by their image-0
+keypoint, so the matches of a pair do not depend on the order the matcher listed them in (hloc's
+``matches0`` cannot hold another order; an export read back gives the same stage). Detector-based matchers
 (SIFT) keep their own keypoints: only identical positions are merged (``cell_px=None``).
 
 Output: ``keypoints.h5`` (format: :mod:`pipeline.io.keypoints_h5`).
@@ -90,6 +92,7 @@ def run(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path,
             i0 = np.searchsorted(cells[a], _cells(m["keypoints0"], cell_px))
             i1 = np.searchsorted(cells[b], _cells(m["keypoints1"], cell_px))
             keep = one_to_one(i0, i1, m["confidence"])
+            keep = keep[np.argsort(i0[keep], kind="stable")]  # canonical order: by image-0 keypoint, as hloc stores them
             idx = np.stack([i0[keep], i1[keep]], axis=1).astype(np.uint32)
             sc = m["confidence"][keep].astype(np.float32)
         matches[(a, b)], match_scores[(a, b)] = idx, sc

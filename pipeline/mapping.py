@@ -50,7 +50,7 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _C
         random_seed=seed,
         num_threads=int(conf["num_threads"]),
         min_num_matches=int(conf["min_num_matches"]),
-        ba_refine_principal_point=bool(conf["ba_refine_principal_point"]),
+        ba_refine_principal_point=conf["principal_point"]["mode"] == "always",
         extract_colors=False,
     )
     if clock is not None:
@@ -61,7 +61,7 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _C
     opts.mapper.num_threads = int(conf["num_threads"])
     if relaxed:
         r = conf["relaxed"]
-        opts.min_num_matches = int(r["min_num_matches"])
+        opts.min_num_matches = 1  # every verified pair of the database (verification.min_inliers decided which)
         opts.mapper.abs_pose_min_num_inliers = int(r["abs_pose_min_num_inliers"])
         opts.mapper.abs_pose_min_inlier_ratio = float(r["abs_pose_min_inlier_ratio"])
         opts.mapper.abs_pose_max_error = float(r["abs_pose_max_error"])
@@ -73,16 +73,16 @@ def _ba_options(conf: dict) -> pycolmap.BundleAdjustmentOptions:
     """Options of the extra global bundle adjustments (merge, ``final_ba``): the mapper's threads and
     principal-point setting (one thread keeps reruns byte-identical)."""
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_principal_point = bool(conf["ba_refine_principal_point"])
+    opts.refine_principal_point = conf["principal_point"]["mode"] == "always"
     opts.ceres.solver_options.num_threads = int(conf["num_threads"])
     return opts
 
 
-def _global_options(conf: dict) -> pycolmap.GlobalPipelineOptions:
+def _global_options(conf: dict, seed: int) -> pycolmap.GlobalPipelineOptions:
     return pycolmap.GlobalPipelineOptions(
         min_model_size=int(conf["min_model_size"]),
         multiple_models=bool(conf["multiple_models"]),
-        random_seed=int(conf["seed"]),
+        random_seed=seed,
         num_threads=int(conf["num_threads"]),
         min_num_matches=int(conf["min_num_matches"]),
     )
@@ -101,7 +101,7 @@ def model_score(models: Models, min_size: int = 3) -> tuple[int, int, float]:
     return (models[k].num_reg_images(), len(names), -float(models[k].compute_mean_reprojection_error()))
 
 
-def _attempts(conf: dict, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models:
+def _attempts(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models:
     """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
     best: Models = {}
     best_score = (0, 0, 0.0)
@@ -111,18 +111,19 @@ def _attempts(conf: dict, database: Path, image_dir: Path, work: Path, clock: _C
         out = work / f"attempt-{k}"
         out.mkdir()
         models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
-                                                   _incremental_options(conf, int(conf["seed"]) + k, clock=clock)))
+                                                   _incremental_options(conf, seed + k, clock=clock)))
         clock.check()
         score = model_score(models, int(conf["min_model_size"]))
         if k == 0 or score > best_score:
             if k:
-                logger.info("mapping attempt %d (seed %d) is better: %s vs %s", k, int(conf["seed"]) + k,
+                logger.info("mapping attempt %d (seed %d) is better: %s vs %s", k, seed + k,
                             score, best_score)
             best, best_score = models, score
     return best
 
 
-def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, models: Models, clock: _Clock) -> Models:
+def _relaxed_pass(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, models: Models,
+                  clock: _Clock) -> Models:
     """Register leftover images into the best model with relaxed pose thresholds, continuing from it.
 
     Images of the other models that connect to it are registered too (the models are merged); a model
@@ -140,7 +141,7 @@ def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, model
     out.mkdir()
     models[k].write(str(start))
     grown = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
-                                              _incremental_options(conf, int(conf["seed"]), relaxed=True, clock=clock),
+                                              _incremental_options(conf, seed, relaxed=True, clock=clock),
                                               input_path=str(start)))
     clock.check()
     g = best_model(grown)
@@ -152,17 +153,18 @@ def _relaxed_pass(conf: dict, database: Path, image_dir: Path, work: Path, model
     return result
 
 
-def run(conf: dict, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
-        isolated: bool = True) -> Models:
-    """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section), replacing it
-    atomically; return the models by index (0 = the most registered images). See :func:`run_with_info`."""
-    return run_with_info(conf, database, image_dir, out_dir, timeout, isolated)[0]
+def run(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
+        isolated: bool = True, soft: float | None = None) -> Models:
+    """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section, ``seed``: ``run.seed``),
+    replacing it atomically; return the models by index (0 = the most registered images). See
+    :func:`run_with_info`."""
+    return run_with_info(conf, seed, database, image_dir, out_dir, timeout, isolated, soft)[0]
 
 
-def run_with_info(conf: dict, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
-                  isolated: bool = True) -> tuple[Models, dict]:
-    """:func:`run`, plus what happened: ``{"time_limited": bool}`` (the soft limit, half of ``timeout``
-    seconds, was reached, so the models may lack images a longer run would register).
+def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
+                  isolated: bool = True, soft: float | None = None) -> tuple[Models, dict]:
+    """:func:`run`, plus what happened: ``{"time_limited": bool}`` (the soft limit, ``soft`` seconds or half
+    of ``timeout``, was reached, so the models may lack images a longer run would register).
 
     Incremental mapping runs ``attempts`` times (different seeds) and keeps the best; with
     ``merge_models``, other models that align with the best one are merged into it
@@ -173,8 +175,9 @@ def run_with_info(conf: dict, database: Path, image_dir: Path, out_dir: Path, ti
     frames), so the mapping reads a copy: ``database`` stays as its stage wrote it.
     """
     out_dir = Path(out_dir)
-    soft = None if timeout is None else timeout / 2
-    call = (conf, Path(database), Path(image_dir), out_dir, soft)
+    if soft is None and timeout is not None:
+        soft = timeout / 2
+    call = (conf, int(seed), Path(database), Path(image_dir), out_dir, soft)
     if isolated:
         info = run_isolated(_map, call, f"mapping of {database}", timeout, disk=out_dir.parent)
     else:
@@ -182,7 +185,7 @@ def run_with_info(conf: dict, database: Path, image_dir: Path, out_dir: Path, ti
     return load_models(out_dir), info
 
 
-def _map(conf: dict, database: Path, image_dir: Path, out_dir: Path, soft_limit: float | None) -> dict:
+def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, soft_limit: float | None) -> dict:
     """The body of :func:`run_with_info`, in the child process: writes ``out_dir``, returns its info."""
     clock = _Clock(soft_limit)
     partial = out_dir.with_name(out_dir.name + ".partial")
@@ -191,25 +194,29 @@ def _map(conf: dict, database: Path, image_dir: Path, out_dir: Path, soft_limit:
     scratch = partial / "scratch"
     scratch.mkdir()
     source, database = database, Path(shutil.copy2(database, scratch / "database.db"))  # COLMAP writes into what it maps
+    mapper_sizes: list[int] = []
     if conf["method"] == "incremental":
-        models = _attempts(conf, database, image_dir, scratch, clock)
+        models = _attempts(conf, seed, database, image_dir, scratch, clock)
+        mapper_sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
+        if len(models) > 1:
+            logger.info("mapping: the mapper gave %d models (%s images)", len(models), ", ".join(map(str, mapper_sizes)))
         if conf["merge_models"] and len(models) > 1:
             m = conf["merge"]
-            triangulation = _incremental_options(conf, int(conf["seed"]))
-            triangulation.min_num_matches = int(m["min_num_matches"])
+            triangulation = _incremental_options(conf, seed)
+            triangulation.min_num_matches = 1  # every verified pair of the database makes tracks
             models = merge_models(models, database, image_dir, scratch / "merge", triangulation, _ba_options(conf),
-                                  int(m["min_inliers"]), float(m["max_relative_error"]), int(conf["seed"]))
+                                  int(m["min_inliers"]), float(m["max_relative_error"]), seed)
         if conf["relaxed_pass"] and not clock.limited:
-            models = _relaxed_pass(conf, database, image_dir, scratch, models, clock)
+            models = _relaxed_pass(conf, seed, database, image_dir, scratch, models, clock)
     elif conf["method"] == "global":
-        models = dict(pycolmap.global_mapping(str(database), str(image_dir), str(scratch), _global_options(conf)))
+        models = dict(pycolmap.global_mapping(str(database), str(image_dir), str(scratch), _global_options(conf, seed)))
     else:
         raise ValueError(f"mapping.method must be 'incremental' or 'global', got {conf['method']!r}")
     if conf["final_ba"] and models:
         best = models[best_model(models)]
         pycolmap.bundle_adjustment(best, _ba_options(conf))
     pp = conf["principal_point"]
-    if pp["refine"] and not conf["ba_refine_principal_point"]:
+    if pp["mode"] == "where_determined":
         ba_options = _ba_options(conf)
         for k in list(models):
             models[k], _ = principal_point.refine(models[k], ba_options, float(pp["max_sigma"]), int(pp["min_images"]))
@@ -224,7 +231,7 @@ def _map(conf: dict, database: Path, image_dir: Path, out_dir: Path, soft_limit:
     if clock.limited:
         logger.warning("mapping of %s reached its time limit (%.0f s, half of run.colmap_timeout_s): keeping the "
                        "%d model(s) it has", source, soft_limit, len(models))
-    return {"time_limited": clock.limited}
+    return {"time_limited": clock.limited, "mapper_models": mapper_sizes}
 
 
 def _ordered(models: Models) -> Models:

@@ -10,6 +10,7 @@ the next run.
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
@@ -59,7 +60,10 @@ class ImageCache:
 def match_pair(matcher: Matcher, cache: ImageCache, a: str, b: str,
                loads: tuple[Callable[[], np.ndarray] | None, Callable[[], np.ndarray] | None] = (None, None)) -> dict:
     """Match one pair from ``cache`` (images turned upright as it says); keypoints come back in the stored
-    images' pixels. ImageError when an image cannot be read."""
+    images' pixels. ImageError when an image cannot be read. A matcher of stored matches
+    (``match_names``, :mod:`pipeline.matchers.hloc`) reads them by name, without the images."""
+    if hasattr(matcher, "match_names"):
+        return matcher.match_names(a, b)
     ia, ib = cache.get(a, loads[0]), cache.get(b, loads[1])
     out = matcher.match_features(ia, ib) if cache.features else matcher.match(ia, ib)  # type: ignore[attr-defined]
     turned = {0: cache.rotations.get(a, 0), 1: cache.rotations.get(b, 0)}
@@ -73,6 +77,17 @@ def match_pair(matcher: Matcher, cache: ImageCache, a: str, b: str,
     return out
 
 
+def past(deadline: float | None) -> bool:
+    """Whether the time budget's ``deadline`` (``time.monotonic()``) has passed."""
+    return deadline is not None and time.monotonic() > deadline
+
+
+def matcher_facts(matcher: Matcher) -> dict:
+    """What the stages after matching need to know of ``matcher``, recorded in the matches file."""
+    shares = bool(getattr(matcher, "shares_keypoints", False))
+    return {"shares_keypoints": shares, "max_size": getattr(matcher, "conf", {}).get("max_size")}
+
+
 def output_name(matcher: Matcher) -> str:
     """The matches file of a matcher's settings: ``matches-<name>-<hash of its signature>.h5``."""
     return f"matches-{matcher.name}-{stage_key(matcher.signature())}.h5"
@@ -81,21 +96,28 @@ def output_name(matcher: Matcher) -> str:
 def run(
     matcher: Matcher, image_dir: Path, pairs: list[Pair], out: Path,
     identities: dict[str, str] | None = None, cache_size: int = 64, rotations: dict[str, int] | None = None,
+    deadline: float | None = None,
 ) -> dict[str, int]:
-    """Match ``pairs`` of images in ``image_dir`` into ``out``; return counts (matched, failed, resumed).
+    """Match ``pairs`` of images in ``image_dir`` into ``out``; return counts (matched, failed, resumed,
+    skipped: left for lack of time past ``deadline``, a ``time.monotonic()`` value).
 
     ``identities`` (image name -> content identity) marks each pair, so a pair is reused only for
     the same image contents (include an image's rotation in its identity when ``rotations`` turn it).
     ``rotations``: degrees each image is turned by; it is matched upright (keypoints still in its pixels).
     """
     signature = signature_text(matcher.signature())
-    writer = MatchesWriter(out, signature)
-    counts = {"matched": 0, "failed": 0, "resumed": 0}
+    writer = MatchesWriter(out, signature, matcher_facts(matcher))
+    counts = {"matched": 0, "failed": 0, "resumed": 0, "skipped": 0}
     cache = ImageCache(image_dir, matcher, cache_size, rotations)
     finished = False
     try:
         todo = writer.todo(pairs, identities, counts)
-        for a, b in tqdm(todo, desc="match", unit="pair", leave=False):
+        for n, (a, b) in enumerate(tqdm(todo, desc="match", unit="pair", leave=False)):
+            if past(deadline):
+                counts["skipped"] = len(todo) - n
+                logger.warning("time budget: %d of %d pairs left unmatched (the next run matches them)",
+                               counts["skipped"], len(todo))
+                break
             try:
                 out_pair = match_pair(matcher, cache, a, b)
             except ImageError as exc:

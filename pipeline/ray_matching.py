@@ -64,7 +64,7 @@ from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
-from pipeline.match_pairs import ImageCache, match_pair
+from pipeline.match_pairs import ImageCache, match_pair, past
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
 
@@ -335,27 +335,29 @@ class _Blobs:
 def run(
     matcher_config: dict, image_dir: Path, pairs: list[Pair], out: Path, identities: dict[str, str] | None = None,
     ray_conf: dict | None = None, *, signature: dict | None = None, cache_size: int = 64,
-    rotations: dict[str, int] | None = None,
+    rotations: dict[str, int] | None = None, facts: dict | None = None, deadline: float | None = None,
 ) -> dict[str, int]:
     """Match ``pairs`` of ``image_dir`` into ``out`` on Ray actors; return counts (matched, failed, resumed).
 
     ``matcher_config`` is a ``matcher`` config section whose ``name`` is the matcher to build (pass the
     one actually in use, e.g. ``sift`` after a TopicFM fallback); ``signature`` the driver's matcher
-    signature, which every actor's must equal (default: the first actor's). ``ray_conf`` is the
+    signature, which every actor's must equal (default: the first actor's); ``facts`` what the driver's
+    matcher records in the file (:func:`pipeline.match_pairs.matcher_facts`). ``ray_conf`` is the
     ``run.ray`` section plus the options in the module docstring. Same files and counts as
-    :func:`pipeline.match_pairs.run` (``rotations`` as there).
+    :func:`pipeline.match_pairs.run` (``rotations`` and ``deadline`` as there: past it no new pair is given
+    out, the ones in flight are still written).
     """
     conf, matcher_config = _options(_plain(ray_conf or {})), _plain(matcher_config)
     image_dir, out = Path(image_dir), Path(out)
     connect(conf)
     pool = _pool(matcher_config, conf, signature_text(signature) if signature is not None else None)
-    writer = MatchesWriter(out, pool.signature)
-    counts = {"matched": 0, "failed": 0, "resumed": 0}
+    writer = MatchesWriter(out, pool.signature, facts)
+    counts = {"matched": 0, "failed": 0, "resumed": 0, "skipped": 0}
     finished = False
     try:
         todo = writer.todo(pairs, identities, counts)
         if todo:
-            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts, rotations).run(todo)
+            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts, rotations, deadline).run(todo)
         finished = True
     finally:
         writer.close(finished=finished)
@@ -366,9 +368,11 @@ class _Dispatcher:
     """Feeds chunks of pairs to the pool's actors, writes results as they come, replaces dead actors."""
 
     def __init__(self, pool: _Pool, conf: dict, image_dir: Path, cache_size: int, writer: MatchesWriter,
-                 identities: dict[str, str] | None, counts: dict[str, int], rotations: dict[str, int] | None) -> None:
+                 identities: dict[str, str] | None, counts: dict[str, int], rotations: dict[str, int] | None,
+                 deadline: float | None = None) -> None:
         self.pool, self.conf, self.writer, self.identities, self.counts = pool, conf, writer, identities, counts
         self.image_dir, self.cache_size, self.rotations = image_dir, cache_size, dict(rotations or {})
+        self.deadline = deadline
         self.blobs = _Blobs(image_dir) if conf["ship_images"] else None
         self.window = max(1, int(conf["inflight_per_worker"]))
         self.inflight: dict[Any, tuple[_Slot, int, Pair]] = {}  # ref -> (slot, actor generation, pair)
@@ -395,13 +399,19 @@ class _Dispatcher:
                         ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
                     for ref in ready:
                         bar.update(self._collect(ref))
+            left = sum(len(c) for block in self.blocks for c in block) + sum(len(s.pending) for s in self.pool.slots)
+            if left:
+                self.counts["skipped"] = left
+                logger.warning("time budget: %d of %d pairs left unmatched (the next run matches them)", left, len(todo))
         finally:
             for ref in self.inflight:  # interrupted: do not leave queued work on the actors
                 with contextlib.suppress(Exception):  # already finished, or its actor is gone
                     ray.cancel(ref)
 
     def _refill(self) -> bool:
-        """Give every actor work up to the window; False when nothing is queued or in flight."""
+        """Give every actor work up to the window (none past the deadline); False when nothing is in flight."""
+        if past(self.deadline):
+            return bool(self.inflight)
         for slot in self.pool.slots:
             while slot.inflight < self.window:
                 if not slot.pending:

@@ -1,14 +1,16 @@
-"""The reconstruction pipeline, scene by scene: IMC data or a folder of images in, COLMAP models and
-an IMC submission out.
+"""One scene's reconstruction: its images in, its COLMAP models out, stage by stage.
 
-Per scene, in ``WORK/<dataset>/<scene>/``, the stages of ``STAGE_TABLE`` run in order, each one
-function with one output, reused when its sidecar key matches (:mod:`pipeline.cache`)::
+In ``WORK/<dataset>/<scene>/`` the stages of ``STAGE_TABLE`` run in order, each one function with one
+output, reused when its sidecar key matches (:mod:`pipeline.cache`)::
 
-    images.json -> pairs.txt -> matches-<matcher>-<hash>.h5 -> keypoints.h5 -> verified.h5
-                -> database.db -> sparse/<k>/
+    images.json -> pairs.txt -> orientation.json -> matches-<matcher>-<hash>.h5 -> keypoints.h5
+                -> verified.h5 -> database.db -> sparse/<k>/
 
-``stages.json`` records the files this run used. The submission is rewritten (atomically) after
-every scene, so an interrupted run always leaves a valid file with every expected row.
+Only the stages up to matching use the matcher; the stages after it read what they need of it from
+the matches file (:func:`pipeline.io.matches_h5.read_facts`), so they also run where no matcher is
+built (``matchers=None``: the stages up to matching are then taken as ``stages.json`` recorded them).
+``stages.json`` records the file, key and status of every stage of the last run. The run loop over
+scenes and datasets, the submission and the time budget are :mod:`pipeline.runner`'s.
 """
 
 from __future__ import annotations
@@ -18,32 +20,32 @@ import functools
 import json
 import logging
 import time
-import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from pipeline import database, hardware, keypoints, mapping, match_pairs, orientation, pairs, verification
 from pipeline.atomic import write_text_atomic
-from pipeline.cache import done_info, run_stage, stage_key
+from pipeline.cache import done_info, is_done, run_stage, stage_key
 from pipeline.cameras import CameraPrior, camera_groups, camera_priors
 from pipeline.config import save_config
-from pipeline.failures import Interrupted, fatal_io_error
-from pipeline.geometry import Pose
-from pipeline.images import IMAGE_EXTENSIONS, ImageInfo, read_survey, survey_images, write_survey
+from pipeline.failures import Interrupted
+from pipeline.images import ImageInfo, read_survey, survey_images, write_survey
+from pipeline.io.matches_h5 import read_facts
 from pipeline.io.pairs_file import Pair, read_pairs
-from pipeline.layout import DataLayout, SceneInput, detect_layout
-from pipeline.locks import run_lock
-from pipeline.matchers.base import FeatureMatcher, Matcher
+from pipeline.layout import SceneInput
+from pipeline.matchers.base import Matcher
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.paths import check_removable, check_roots, inside, protected, remove_tree
+from pipeline.paths import inside, remove_tree
 from pipeline.runtime import seed_everything, set_colmap_log_level
-from pipeline.submission import read_previous_submission, write_submission
-from pipeline.summary import STAGES, RunSummary, SceneResult
+from pipeline.summary import STAGES, SceneResult
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["STAGES", "STAGE_TABLE", "RunSummary", "SceneResult", "reconstruct_scene", "run"]
+__all__ = ["MATCHER_STAGES", "STAGES", "STAGE_TABLE", "SceneResult", "reconstruct_scene", "scene_work_dir", "start_run"]
+
+MATCHER_STAGES = ("pairs", "orientation", "matches")  # the stages that need the matcher (their keys, their work)
+MIN_MAPPING_SECONDS = 20.0  # the least a mapping is given when the time budget is nearly spent
 
 
 @dataclass
@@ -53,7 +55,8 @@ class SceneRun:
     scene: SceneInput
     work: Path
     config: dict
-    matchers: MatcherProvider
+    matchers: MatcherProvider | None  # None: the matcher's stages were run before (stages.json)
+    deadline: float | None = None  # time.monotonic() by which the scene should be done (the time budget)
     infos: dict[str, ImageInfo] = field(default_factory=dict)
     priors: dict[str, CameraPrior] = field(default_factory=dict)
     groups: dict[str, int] = field(default_factory=dict)  # camera index of each image
@@ -71,7 +74,13 @@ class SceneRun:
     @property
     def matcher(self) -> Matcher:
         """The matcher for this scene's config (built once per run)."""
+        if self.matchers is None:
+            raise RuntimeError(f"{self.scene.key}: no matcher here; its matching was done before")
         return self.matchers.get(self.config)
+
+    def seconds_left(self) -> float | None:
+        """Seconds to the scene's deadline (None: no time budget)."""
+        return None if self.deadline is None else self.deadline - time.monotonic()
 
     @property
     def identities(self) -> dict[str, str]:
@@ -134,28 +143,31 @@ def _compute_matches(s: SceneRun, out: Path) -> dict:
         # the matcher in use (SIFT after a TopicFM fallback), so the actors build the same one
         conf = {**s.config["matcher"], "name": s.matcher.name}
         counts = ray_matching.run(conf, s.scene.image_dir, s.pairs, out, s.match_identities, s.config["run"]["ray"],
-                                  signature=s.matcher.signature(), rotations=s.rotations)
+                                  signature=s.matcher.signature(), rotations=s.rotations,
+                                  facts=match_pairs.matcher_facts(s.matcher), deadline=s.deadline)
     else:
-        counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.match_identities, rotations=s.rotations)
+        counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.match_identities, rotations=s.rotations,
+                                 deadline=s.deadline)
     s.match_counts = counts
-    return {"counts": counts, "complete": counts["failed"] == 0}  # failed pairs: retried by the next run
+    # Pairs that failed or were left for lack of time are matched by the next run (the stage is not done).
+    return {"counts": counts, "complete": counts["failed"] == 0 and counts.get("skipped", 0) == 0}
 
 
 def _collect_matches(s: SceneRun, out: Path, result: SceneResult) -> None:
     counts = done_info(out).get("counts") or s.match_counts
-    result.pairs_matched = len(s.pairs) - int(counts.get("failed", 0))
+    result.pairs_matched = len(s.pairs) - int(counts.get("failed", 0)) - int(counts.get("skipped", 0))
 
 
 def _cell_px(s: SceneRun) -> float | None:
-    """The merge grid: none for matchers whose detections are shared across pairs."""
-    m = s.matcher
-    return None if isinstance(m, FeatureMatcher) and m.shares_keypoints else float(s.config["merge"]["cell_px"])
+    """The merge grid, from the matches file: none for matchers whose detections are shared across pairs."""
+    shared = read_facts(s.paths["matches"]).get("shares_keypoints", False)
+    return None if shared else float(s.config["keypoints"]["cell_px"])
 
 
 def _working_scales(s: SceneRun) -> dict[str, float]:
-    """Original / working size of each image for the matcher in use (at least 1: matchers that upsample
-    small images do not make them more precise than their pixels)."""
-    size = s.config["matcher"][s.matcher.name]["max_size"]
+    """Original / working size of each image for the matches' matcher, from the matches file (at least 1:
+    matchers that upsample small images do not make them more precise than their pixels)."""
+    size = read_facts(s.paths["matches"]).get("max_size")
     return {n: max(1.0, max(i.width, i.height) / float(size)) if size else 1.0 for n, i in s.infos.items()}
 
 
@@ -169,13 +181,30 @@ def _timeout(s: SceneRun) -> float | None:
     return None if value is None else float(value)
 
 
+def _mapping_limits(s: SceneRun) -> tuple[float | None, float | None]:
+    """(soft, hard) seconds for one mapping: half of ``run.colmap_timeout_s`` and all of it, the soft one
+    cut to what the time budget leaves (at least MIN_MAPPING_SECONDS), the hard one then to twice that."""
+    hard = _timeout(s)
+    soft = None if hard is None else hard / 2
+    left = s.seconds_left()
+    if left is not None:
+        soft = max(MIN_MAPPING_SECONDS, left) if soft is None else min(soft, max(MIN_MAPPING_SECONDS, left))
+        hard = 2 * soft + 30 if hard is None else min(hard, 2 * soft + 30)
+    return soft, hard
+
+
 def _compute_mapping(s: SceneRun, out: Path) -> dict:
     if not done_info(s.paths["verification"])["verified"]:
         out.mkdir()
         return {"models": {}}
-    models, mapped = mapping.run_with_info(s.config["mapping"], s.paths["database"], s.scene.image_dir, out, _timeout(s))
-    info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values()))}
-    if s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups) and not mapped["time_limited"]:
+    soft, hard = _mapping_limits(s)
+    models, mapped = mapping.run_with_info(s.config["mapping"], int(s.config["run"]["seed"]), s.paths["database"],
+                                           s.scene.image_dir, out, hard, soft=soft)
+    info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values())),
+                  "mapper_models": mapped.get("mapper_models", [])}
+    left = s.seconds_left()
+    if (s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups)
+            and not mapped["time_limited"] and (left is None or left > MIN_MAPPING_SECONDS)):
         info["fallback"] = _check_grouping(s, out, models)
     if mapped["time_limited"]:
         info["complete"] = False  # the models are used now; the next run maps the scene again
@@ -191,7 +220,9 @@ def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
     try:
         database.run(s.config["cameras"], s.priors, per_image, s.paths["keypoints"], s.paths["verification"], s.pairs,
                      alt_db, _timeout(s))
-        alt = mapping.run(s.config["mapping"], alt_db, s.scene.image_dir, alt_out, _timeout(s))
+        soft, hard = _mapping_limits(s)
+        alt = mapping.run(s.config["mapping"], int(s.config["run"]["seed"]), alt_db, s.scene.image_dir, alt_out, hard,
+                          soft=soft)
     finally:
         remove_tree(alt_db, s.work)
     min_size = int(s.config["mapping"]["min_model_size"])
@@ -230,9 +261,10 @@ def _nothing(s: SceneRun, out: Path, result: SceneResult) -> None:
 
 STAGE_TABLE: tuple[Stage, ...] = (
     Stage("pairs", lambda s: s.work / "pairs.txt",
-          lambda s: [s.identities, pairs.pairs_signature(s.config["pairs"], s.config["matcher"]["topicfm"])],
+          lambda s: [s.identities, pairs.pairs_signature(s.config["pairs"], s.config["matcher"]["topicfm"],
+                                                         (s.scene.dataset, s.scene.scene))],
           lambda s, out: {"counts": pairs.run(s.config["pairs"], s.config["matcher"]["topicfm"], s.scene.image_dir,
-                                              s.names, out)},
+                                              s.names, out, (s.scene.dataset, s.scene.scene))},
           _collect_pairs),
     Stage("orientation", lambda s: s.work / "orientation.json", _orientation_inputs, _compute_orientation,
           _collect_orientation),
@@ -243,14 +275,16 @@ STAGE_TABLE: tuple[Stage, ...] = (
     Stage("verification", lambda s: s.work / "verified.h5",
           lambda s: [s.config["verification"], s.config["run"]["seed"], _working_scales(s)],
           lambda s, out: verification.run(s.config["verification"], s.paths["keypoints"], s.pairs, out,
-                                          seed=int(s.config["run"]["seed"]), scales=_working_scales(s)),
+                                          seed=int(s.config["run"]["seed"]), scales=_working_scales(s),
+                                          deadline=s.deadline),
           _collect_verified),
     Stage("database", lambda s: s.work / "database.db",
           lambda s: [s.config["cameras"], {n: asdict(p) for n, p in s.priors.items()}, s.groups],
           lambda s, out: database.run(s.config["cameras"], s.priors, s.groups, s.paths["keypoints"],
                                       s.paths["verification"], s.pairs, out, _timeout(s)),
           _nothing),
-    Stage("mapping", lambda s: s.work / "sparse", lambda s: s.config["mapping"], _compute_mapping, _collect_models),
+    Stage("mapping", lambda s: s.work / "sparse", lambda s: [s.config["mapping"], s.config["run"]["seed"]],
+          _compute_mapping, _collect_models),
 )
 assert tuple(st.name for st in STAGE_TABLE) == STAGES[1:]
 
@@ -281,16 +315,21 @@ def _survey(s: SceneRun, result: SceneResult) -> None:
     result.valid_images = len(s.infos)
 
 
-def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider,
-                      stop_after: str | None = None) -> SceneResult:
-    """Run every stage of one scene in ``work`` (resuming from what is cached); never raises for bad input."""
+def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider | None,
+                      stop_after: str | None = None, deadline: float | None = None) -> SceneResult:
+    """Run every stage of one scene in ``work`` (resuming from what is cached); never raises for bad input.
+
+    ``matchers=None``: the stages up to matching are not run but taken as ``stages.json`` recorded them
+    (a Ray task after the driver matched); ``deadline`` (``time.monotonic()``): the time budget's end of
+    this scene, checked inside matching, verification and mapping (what is left is done by the next run).
+    """
     result = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems))
     for p in scene.problems:
         logger.error("%s: %s", scene.key, p)
     if not scene.image_dir.is_dir() or not scene.names:
         return result
     work.mkdir(parents=True, exist_ok=True)
-    s = SceneRun(scene, work, config, matchers)
+    s = SceneRun(scene, work, config, matchers, deadline)
     try:
         with _timed(result, "images"):
             _survey(s, result)
@@ -304,13 +343,18 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
     if stop_after == "images":
         return result
     previous = stage_key(s.identities)
+    recorded = _recorded(s) if matchers is None else {}
     for stage in STAGE_TABLE:
         try:
             with _timed(result, stage.name):
-                out = stage.output(s)
-                key = stage_key(previous, stage.depends(s))
-                result.status[stage.name] = run_stage(out, key, functools.partial(stage.compute, s, out),
-                                                      resumable=stage.resumable)
+                if stage.name in recorded:
+                    out, key = recorded[stage.name]
+                    result.status[stage.name] = "cached"
+                else:
+                    out = stage.output(s)
+                    key = stage_key(previous, stage.depends(s))
+                    result.status[stage.name] = run_stage(out, key, functools.partial(stage.compute, s, out),
+                                                          resumable=stage.resumable)
                 # An incomplete output (pairs that failed to match) gives later stages another key, so the
                 # complete rerun does not reuse what was built on it.
                 previous = key if result.status[stage.name] != "incomplete" else stage_key(key, "incomplete")
@@ -323,6 +367,23 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
         if stop_after == stage.name:
             break
     return result
+
+
+def _recorded(s: SceneRun) -> dict[str, tuple[Path, str]]:
+    """The outputs and keys ``stages.json`` recorded for the matcher's stages, each still done."""
+    try:
+        manifest = json.loads((s.work / "stages.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        manifest = {}
+    found = {}
+    for name in MATCHER_STAGES:
+        entry = manifest.get(name) or {}
+        out = s.work / str(entry.get("file", ""))
+        if not entry or not is_done(out, str(entry.get("key"))):
+            raise RuntimeError(f"{s.scene.key}: its {name} stage was not done before (no usable entry in "
+                               f"{s.work / 'stages.json'}); run the scene with its matcher first")
+        found[name] = (out, str(entry["key"]))
+    return found
 
 
 def _write_manifest(s: SceneRun, result: SceneResult) -> None:
@@ -345,148 +406,6 @@ def start_run(config: dict, work: Path) -> MatcherProvider:
     return matchers
 
 
-def run(
-    data: str | Path,
-    out: str | Path,
-    config: dict,
-    work: str | Path = "work",
-    scenes: list[str] | None = None,
-    split: str | None = None,
-    stop_after: str | None = None,
-    plan: Callable[[SceneInput, dict, float], dict] | None = None,
-    fresh: bool = False,
-) -> RunSummary:
-    """Reconstruct every scene of ``data`` and write the submission ``out``; see the module docstring.
-
-    ``plan(scene, config, elapsed_seconds)``, when given, returns the config to use for that scene
-    (e.g. a time budget that lowers resolution or pair counts for late scenes). The registered rows of
-    an existing submission at ``out`` are kept for every scene this run does not finish (interrupted,
-    failed, or stopped early), so a rerun never leaves fewer results than it started from; ``fresh``
-    clears each scene's cached stages before the scene is redone (its rows are replaced once it is).
-    The run holds the locks of ``work`` and ``out`` (:mod:`pipeline.locks`) throughout.
-    """
-    t0 = time.perf_counter()
-    work, out, data = Path(work), Path(out), Path(data)
-    with contextlib.ExitStack() as held:
-        held.enter_context(run_lock(work))
-        layout: DataLayout = detect_layout(data, split=split, scenes=scenes)
-        logger.info("found %s", layout.describe())
-        check_roots(data, work, out, IMAGE_EXTENSIONS)
-        guarded = protected(data, work, [s.image_dir for s in layout.scenes])
-        for scene in layout.scenes:  # every scene's work folder stays under --work, checked before any work
-            folder = scene_work_dir(work, scene)
-            if fresh:
-                check_removable(folder, work, guarded)
-        held.enter_context(run_lock(work, out))  # the submission's lock, once --out is known to be safe
-        if scenes and out.is_file() and layout.sample_submission is None:
-            layout.rows = layout.all_rows  # the other scenes' rows of --out stay as they are
-        matchers = start_run(config, work)
-        # Kept until each scene is redone (with fresh too): a killed rerun never leaves fewer rows than before.
-        poses: dict[tuple[str, str, str], Pose] = read_previous_submission(out, layout.rows)
-        if poses:
-            logger.info("%s: keeping its %d registered row(s) until their scenes are redone", out, len(poses))
-        write_submission(out, layout.rows, poses)
-        if _parallel_scenes(config, layout, plan, stop_after):
-            results = _run_scenes_on_ray(layout, work, config, matchers, poses, out, fresh, guarded)
-        else:
-            results = _run_scenes_in_order(layout, work, config, matchers, poses, out, fresh, stop_after, plan, t0,
-                                           guarded)
-        summary = RunSummary(layout.describe(), matchers.name, matchers.fallback, str(out), results,
-                             time.perf_counter() - t0, layout.split)
-        write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
-    return summary
-
-
-def _run_scenes_in_order(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
-                         poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool, stop_after: str | None,
-                         plan: Callable[[SceneInput, dict, float], dict] | None, t0: float, guarded: list[Path]
-                         ) -> list[SceneResult]:
-    """Every scene, one after another; the submission is rewritten after each scene."""
-    results = []
-    for scene in layout.scenes:
-        logger.info("scene %s: %d image(s)", scene.key, len(scene.names))
-        scene_work = _scene_work(work, scene, fresh, guarded)
-        scene_config = plan(scene, config, time.perf_counter() - t0) if plan else config
-        try:
-            res = reconstruct_scene(scene, scene_work, scene_config, matchers, stop_after)
-        except Exception as exc:  # one broken scene must not cost the others their rows
-            if fatal_io_error(exc):
-                raise  # a full or unwritable disk: the next scene would fail the same way
-            logger.error("scene %s failed: %s", scene.key, exc)
-            logger.debug("%s", traceback.format_exc())
-            res = SceneResult.failed(scene.key, len(scene.names), scene.problems, exc)
-        _merge_poses(poses, scene, res)
-        results.append(res)
-        write_submission(out, layout.rows, poses)
-        logger.info("scene %s: %d/%d registered (%s)%s", scene.key, res.registered, res.images,
-                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()),
-                    f"; model {res.model_dir}" if res.model_dir else "")
-    return results
-
-
 def scene_work_dir(work: Path, scene: SceneInput) -> Path:
     """The scene's work folder ``work/<dataset>/<scene>``; UnsafePathError when it would lie outside ``work``."""
     return inside(work, scene.dataset, scene.scene, what=f"the work folder of scene {scene.key}")
-
-
-def _scene_work(work: Path, scene: SceneInput, fresh: bool, guarded: list[Path]) -> Path:
-    """The scene's work folder, emptied first with ``fresh`` (never anything outside ``work``, nor the
-    ``guarded`` input folders)."""
-    scene_work = scene_work_dir(work, scene)
-    if fresh:
-        remove_tree(scene_work, work, protect=guarded)
-    return scene_work
-
-
-def _parallel_scenes(config: dict, layout: DataLayout, plan: Callable | None, stop_after: str | None) -> bool:
-    """Whether the stages after matching run as Ray tasks, one scene per task (``run.ray.parallel_scenes``)."""
-    return (config["run"]["executor"] == "ray" and bool(config["run"]["ray"]["parallel_scenes"]) and plan is None
-            and stop_after is None and len(layout.scenes) > 1)
-
-
-def _run_scenes_on_ray(layout: DataLayout, work: Path, config: dict, matchers: MatcherProvider,
-                       poses: dict[tuple[str, str, str], Pose], out: Path, fresh: bool, guarded: list[Path]
-                       ) -> list[SceneResult]:
-    """Every scene's matching on the driver (through the matching actors), then the later stages as Ray
-    tasks; the submission is rewritten after each task. Results in layout order."""
-    from pipeline import ray_scenes  # imports ray: only when asked for
-
-    jobs = []
-    for scene in layout.scenes:
-        scene_work = _scene_work(work, scene, fresh, guarded)
-        logger.info("scene %s: %d image(s), matching", scene.key, len(scene.names))
-        try:
-            reconstruct_scene(scene, scene_work, config, matchers, stop_after="matches")
-        except Exception as exc:  # the task reports the scene's failure (its stages find the same problem)
-            if fatal_io_error(exc):
-                raise
-            logger.error("scene %s: matching failed: %s", scene.key, exc)
-        jobs.append((scene, scene_work))
-    done: dict[str, SceneResult] = {}
-
-    def finished(scene: SceneInput, res: SceneResult) -> None:
-        _merge_poses(poses, scene, res)
-        done[scene.key] = res
-        write_submission(out, layout.rows, poses)
-        logger.info("scene %s: %d/%d registered (task %s)", scene.key, res.registered, res.images,
-                    ", ".join(f"{k} {v:.1f}s" for k, v in res.times.items()))
-
-    ray_scenes.run_scenes(reconstruct_scene, jobs, config, matchers.get(config), finished)
-    return [done[s.key] for s in layout.scenes]
-
-
-def _merge_poses(poses: dict[tuple[str, str, str], Pose], scene: SceneInput, res: SceneResult) -> None:
-    """Replace a scene's rows by this run's poses when the scene was reconstructed to the end; otherwise
-    keep the rows an earlier submission had for it (and say so)."""
-    keys = [(scene.dataset, scene.scene, n) for n in scene.names]
-    if "mapping" not in res.status:
-        kept = sum(k in poses for k in keys)
-        if kept:
-            res.kept_previous = kept
-            logger.warning("scene %s was not finished: keeping its %d registered row(s) from the earlier submission",
-                           scene.key, kept)
-        return
-    for k in keys:
-        poses.pop(k, None)
-    for name, pose in res.poses.items():
-        poses[(scene.dataset, scene.scene, name)] = pose

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import time
 from pathlib import Path
 
+from pipeline.budget import TimeBudget
 from pipeline.config import MATCHERS, ConfigError, load_config
-from pipeline.evaluate import evaluate
 from pipeline.failures import (
     EXIT_DEGRADED,
     EXIT_INPUT,
@@ -21,13 +22,13 @@ from pipeline.failures import (
     fatal_io_error,
     terminate_on_sigterm,
 )
-from pipeline.imc2025.run import Imc2025Summary, report, run_imc2025
-from pipeline.layout import LayoutError, imc2025_split
+from pipeline.layout import LayoutError
 from pipeline.locks import RunLockedError, run_lock
 from pipeline.matchers.provider import WeightsError
+from pipeline.model_out import check_model_out, model_units, write_models
 from pipeline.paths import UnsafePathError
-from pipeline.reconstruct import run
-from pipeline.summary import STAGES, RunSummary
+from pipeline.runner import plan_run, run
+from pipeline.summary import STAGES
 from pipeline.synth import make_scene
 
 logger = logging.getLogger(__name__)
@@ -37,12 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``reconstruct`` command's options."""
     p = argparse.ArgumentParser(
         prog="python -m pipeline reconstruct",
-        description="Reconstruct IMC2023/IMC2024 scenes or a folder of images and write an IMC submission.",
+        description="Reconstruct a folder of photos, IMC2023 / IMC2024 scenes or IMC2025 datasets into COLMAP models, "
+                    "and write an IMC submission. Example: python -m pipeline reconstruct photos/ --model-out model/",
     )
+    p.add_argument("photos", nargs="?", type=Path, default=None,
+                   help="a folder of images, or a competition root (train/, test/); the same as --data")
     p.add_argument("--data", type=Path, default=None,
                    help="competition root (train/, test/) or a folder of images; default: the embedded synthetic "
                         "scene, rendered on first use into WORK/synthetic-data")
-    p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
+    p.add_argument("--out", type=Path, default=None, help="submission CSV to write (default WORK/submission.csv)")
+    p.add_argument("--model-out", type=Path, default=None, metavar="MODEL",
+                   help="also write each scene's models here: sparse/<k> (COLMAP binary and text, largest first), "
+                        "points.ply, view.png, view.html (turn it with the mouse) and summary.txt")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
     p.add_argument("--matcher", choices=MATCHERS, help="matcher (overrides matcher.name)")
     p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
@@ -51,6 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
     p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
+    p.add_argument("--budget-hours", type=float, default=None, metavar="H",
+                   help="a time budget for the whole run: each scene (IMC2025: dataset) gets its share of what is "
+                        "left, with cheaper settings when it would overrun, and stops at its share's end")
     p.add_argument("--fresh", action="store_true",
                    help="start over: recompute every stage of each scene (an existing --out keeps its rows until "
                         "their scene is redone)")
@@ -66,36 +76,45 @@ def default_data(work: Path) -> Path:
     return root
 
 
-def score_against_labels(data: Path, split: str | None, submission: Path) -> dict[str, dict] | None:
-    """IMC2023 and IMC2024 scores of a train-split submission when its labels are present, else None."""
-    folder = data / "train"
-    labels, thresholds = folder / "train_labels.csv", folder / "train_thresholds.csv"
-    if split == "test" or not labels.is_file() or not thresholds.is_file():
-        return None
-    return {m: evaluate(labels, thresholds, submission, metric=m, allow_missing=True) for m in ("imc2023", "imc2024")}
-
-
 def cli(argv: list[str]) -> int:
     """Run, print the per-scene summary (and scores on labelled data); the exit code follows
     :mod:`pipeline.failures` (0 done, 3 some scenes degraded, 2 bad input, 1 I/O, 75 busy, 130 / 143 stopped)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.photos is not None and args.data is not None and args.photos != args.data:
+        parser.error(f"two inputs given: {args.photos} and --data {args.data}; give one")
+    out = args.out if args.out is not None else args.work / "submission.csv"
     overrides = list(args.overrides)
     if args.matcher:
         overrides.append(f"matcher.name={args.matcher}")
     terminate_on_sigterm()
+    started = time.monotonic()
     try:
         config = load_config(args.config, overrides)
+        if args.budget_hours is not None and not args.budget_hours > 0:
+            raise ConfigError(f"--budget-hours {args.budget_hours}: must be a positive number of hours")
         if args.work.exists() and not args.work.is_dir():
             logger.error("--work %s: is a file, not a folder", args.work)
             return EXIT_IO
         with run_lock(args.work):  # run() takes the submission's lock once --out is checked
-            data = args.data if args.data is not None else default_data(args.work)
-            if imc2025_split(data, args.split):
-                summary: RunSummary | Imc2025Summary = run_imc2025(data, args.out, config, args.work, args.scenes,
-                                                                  args.split, args.stop_after, fresh=args.fresh)
-            else:
-                summary = run(data, args.out, config, args.work, args.scenes, args.split, args.stop_after,
-                              fresh=args.fresh)
+            given = args.photos if args.photos is not None else args.data
+            data = given if given is not None else default_data(args.work)
+            if args.model_out is not None:
+                check_model_out(args.model_out, data, args.work)
+            budget = None
+            if args.budget_hours is not None:
+                plan = plan_run(data, args.work, args.split, args.scenes)
+                budget = TimeBudget(args.budget_hours * 3600 - (time.monotonic() - started),
+                                    {u.key: len(u.names) for u in plan.units})
+            summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
+                          fresh=args.fresh, budget=budget)
+            models = {}
+            if args.model_out is not None and args.stop_after is not None:
+                logger.warning("--model-out %s: nothing written, the run stopped after %s", args.model_out, args.stop_after)
+            elif args.model_out is not None:
+                plan = plan_run(data, args.work, args.split, args.scenes, out)
+                units = model_units(summary.units, {u.key: u.image_dir for u in plan.units})
+                models = write_models(units, args.model_out, plan.guarded)
     except (ConfigError, LayoutError, WeightsError, UnsafePathError) as exc:
         logger.error("%s", exc)
         return EXIT_INPUT
@@ -113,31 +132,17 @@ def cli(argv: list[str]) -> int:
         message = fatal_io_error(exc)
         if message is None:
             raise
-        logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, args.out, args.work)
+        logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, out, args.work)
         return EXIT_IO
-    if isinstance(summary, Imc2025Summary):
-        print(report(summary, data))
-    else:
-        print(summary.table())
-        if summary.matcher_fallback:
-            print(f"\nNOTE: {summary.matcher_fallback}")
-        if args.stop_after is None:
-            try:
-                scores = score_against_labels(data, summary.split, args.out)
-            except ValueError as exc:  # labels that do not fit the data: report, but the run itself succeeded
-                logger.warning("could not score against the train labels: %s", exc)
-                scores = None
-            if scores:
-                ran = {s.key for s in summary.scenes}
-                print("\n| scene | mAA imc2023 | mAA imc2024 |\n|---|---:|---:|")
-                for key in sorted(ran & set(scores["imc2023"]["scenes"])):
-                    print(f"| {key} | {scores['imc2023']['scenes'][key]:.4f} | {scores['imc2024']['scenes'][key]:.4f} |")
-        print(f"\nsubmission: {summary.submission} ({summary.total_time:.1f}s)")
+    print(summary.report())
+    for key, stats in models.items():
+        print("\n".join([f"{key}: models in {args.model_out if len(models) == 1 else args.model_out / key}",
+                          *(f"  {s.line()}" for s in stats)] if stats else [f"{key}: no model"]))
     degraded = [] if args.stop_after else summary.degraded()
     for line in degraded:
         logger.error("degraded: %s", line)
     if degraded:
         logger.error("the submission %s has every row, but %d scene(s) above are not this run's reconstruction "
-                     "(exit %d)", args.out, len(degraded), EXIT_DEGRADED)
+                     "(exit %d)", out, len(degraded), EXIT_DEGRADED)
         return EXIT_DEGRADED
     return EXIT_OK

@@ -1,4 +1,4 @@
-"""What a run did, for people and for ``summary.json``: per-scene results and the run summary table."""
+"""What a run did, for people and for ``summary.json``: per-scene results, the run summary and its report."""
 
 from __future__ import annotations
 
@@ -36,6 +36,26 @@ class SceneResult:
         """The result of a scene whose run raised ``exc``."""
         return cls(key, images=images, problems=list(problems), error=f"{type(exc).__name__}: {exc}")
 
+    TABLE_HEAD = ("| scene | images | pairs | matched | verified | registered | " + " | ".join(STAGES) + " | notes |\n"
+                  + "|" + "---|" * (7 + len(STAGES)))
+
+    @property
+    def finished(self) -> bool:
+        """Whether the scene ran to the end (mapping done): its rows are then this run's."""
+        return "mapping" in self.status and self.error is None
+
+    def one_line(self) -> str:
+        """The log line of a finished scene: registered images, stage times, the model folder."""
+        times = ", ".join(f"{k} {v:.1f}s" for k, v in self.times.items())
+        return f"{self.registered}/{self.images} registered ({times})" + (f"; model {self.model_dir}" if self.model_dir else "")
+
+    def table_row(self) -> str:
+        """The scene's row of the summary table."""
+        times = " | ".join(f"{self.times[k]:.1f}s" if k in self.times else "-" for k in STAGES)
+        note = self.error or ("; ".join(self.problems[:2]) if self.problems else "")
+        return (f"| {self.key} | {self.images} | {self.pairs} | {self.pairs_matched} | {self.pairs_verified} | "
+                f"{self.registered}/{self.images} | {times} | {note} |")
+
     def degraded(self) -> str | None:
         """Why this scene's rows are not a reconstruction of it (None when they are)."""
         if self.error:
@@ -56,43 +76,81 @@ class SceneResult:
 
 @dataclass
 class RunSummary:
-    """Everything a run did: the layout found, the matcher used (and any fallback), per-scene results."""
+    """Everything a run did: the layout found, the matcher used (and any fallback), each unit's result
+    (a :class:`SceneResult`, or an IMC2025 dataset's), the time budget's decisions and the scores."""
 
+    kind: str  # imc2023 | imc2024 | folder | imc2025
     layout: str
     matcher: str
     matcher_fallback: str | None
     submission: str
-    scenes: list[SceneResult]
+    units: list
     total_time: float = 0.0
     split: str | None = None
+    budget: list = field(default_factory=list)  # pipeline.budget.Decision per unit, when a budget was given
+    scores: dict | None = None  # metric -> the result of pipeline.evaluate.evaluate, where labels were found
+
+    @property
+    def scenes(self) -> list:
+        """The units' results (scenes; IMC2025: datasets)."""
+        return self.units
+
+    @property
+    def datasets(self) -> list:
+        """The units' results (the name the IMC2025 layout gives them)."""
+        return self.units
 
     def degraded(self) -> list[str]:
-        """One line per scene whose rows are not this run's reconstruction: it failed, was not finished,
-        or produced no model (its images get earlier or fallback poses)."""
-        return [line for s in self.scenes if (line := s.degraded())]
+        """One line per unit whose rows are not this run's result: it failed, was not finished, or produced
+        no model (its images get earlier or fallback poses)."""
+        return [line for u in self.units if (line := u.degraded())]
 
     def to_json(self) -> dict:
         """A JSON-serialisable form for ``summary.json``."""
         return {
+            "kind": self.kind,
             "layout": self.layout,
             "split": self.split,
             "matcher": self.matcher,
             "matcher_fallback": self.matcher_fallback,
             "submission": self.submission,
             "total_time": round(self.total_time, 3),
-            "scenes": [s.to_json() for s in self.scenes],
+            "scenes" if self.kind != "imc2025" else "datasets": [u.to_json() for u in self.units],
+            "budget": [d.describe() for d in self.budget],
+            "scores": {m: {k: r[k] for k in ("mean", "datasets", "scenes") if k in r} for m, r in (self.scores or {}).items()},
         }
 
     def table(self) -> str:
-        """The per-scene summary as a Markdown table."""
-        head = "| scene | images | pairs | matched | verified | registered | " + " | ".join(STAGES) + " | notes |"
-        sep = "|" + "---|" * (7 + len(STAGES))
-        lines = [head, sep]
-        for s in self.scenes:
-            times = " | ".join(f"{s.times[k]:.1f}s" if k in s.times else "-" for k in STAGES)
-            note = s.error or ("; ".join(s.problems[:2]) if s.problems else "")
-            lines.append(
-                f"| {s.key} | {s.images} | {s.pairs} | {s.pairs_matched} | {s.pairs_verified} | "
-                f"{s.registered}/{s.images} | {times} | {note} |"
-            )
+        """The per-unit summary as a Markdown table."""
+        if not self.units:
+            return "(no scenes)"
+        return "\n".join([type(self.units[0]).TABLE_HEAD, *(u.table_row() for u in self.units)])
+
+    def scores_table(self) -> str:
+        """The scores against the labels as a Markdown table ("" when the run was not scored)."""
+        if not self.scores:
+            return ""
+        if "imc2025" in self.scores:
+            r = self.scores["imc2025"]
+            lines = ["| dataset | IMC2025 score | mAA | clusterness |", "|---|---:|---:|---:|"]
+            lines += [f"| {d} | {r['datasets'][d]:.4f} | {r['maa'][d]:.4f} | {r['clusterness'][d]:.4f} |"
+                      for d in (u.key for u in self.units) if d in r["datasets"]]
+            return "\n".join(lines)
+        metrics = sorted(self.scores)
+        lines = ["| scene | " + " | ".join(f"mAA {m}" for m in metrics) + " |", "|---|" + "---:|" * len(metrics)]
+        for key in (u.key for u in self.units):
+            if all(key in self.scores[m]["scenes"] for m in metrics):
+                lines.append(f"| {key} | " + " | ".join(f"{self.scores[m]['scenes'][key]:.4f}" for m in metrics) + " |")
         return "\n".join(lines)
+
+    def report(self) -> str:
+        """What the command prints: the table, the matcher fallback, the budget's decisions, the scores."""
+        parts = [self.table()]
+        if self.matcher_fallback:
+            parts.append(f"NOTE: {self.matcher_fallback}")
+        if self.budget:
+            parts.append("time budget:\n" + "\n".join(f"  {d.describe()}" for d in self.budget))
+        if self.scores_table():
+            parts.append(self.scores_table())
+        parts.append(f"submission: {self.submission} ({self.total_time:.1f}s)")
+        return "\n\n".join(parts)

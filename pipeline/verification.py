@@ -7,6 +7,7 @@ Reads the merged keypoints and matches of ``keypoints.h5``; writes ``verified.h5
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,19 +22,25 @@ logger = logging.getLogger(__name__)
 
 
 def run(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed: int = 0,
-        scales: dict[str, float] | None = None) -> dict[str, int]:
+        scales: dict[str, float] | None = None, deadline: float | None = None) -> dict[str, int]:
     """Verify every pair's merged matches (``conf``: the ``verification`` section); write ``out``; return counts.
 
     ``threshold_px`` is in original-image pixels, or, with ``scale_threshold``, in pixels of the
     matcher's working resolution: multiplied per pair by the mean of the two images' ``scales``
-    (original / working size, never below 1).
+    (original / working size, never below 1). Past ``deadline`` (``time.monotonic()``) the pairs left
+    are not verified: the output then says ``complete: false`` and the next run verifies them all.
     """
     keypoints = read_keypoints(keypoints_path)
     merged = read_merged_matches(keypoints_path, pairs)
     verified: Verified = {}
     num_matches: dict[Pair, int] = {}
     min_inliers = int(conf["min_inliers"])
-    for a, b in tqdm(pairs, desc="verify", unit="pair", leave=False):
+    skipped = 0
+    for n, (a, b) in enumerate(tqdm(pairs, desc="verify", unit="pair", leave=False)):
+        if deadline is not None and time.monotonic() > deadline:
+            skipped = len(pairs) - n
+            logger.warning("time budget: %d of %d pairs left unverified", skipped, len(pairs))
+            break
         matches = merged.get((a, b))
         if matches is None or len(matches) < min_inliers:
             continue
@@ -49,4 +56,4 @@ def run(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed: in
         verified[(a, b)] = (F, matches[mask].astype(np.uint32))
         num_matches[(a, b)] = len(matches)
     write_verified(out, verified, num_matches)
-    return {"verified": len(verified)}
+    return {"verified": len(verified), **({"skipped": skipped, "complete": False} if skipped else {})}

@@ -1,4 +1,4 @@
-"""Pictures of what the pipeline did: matches of one pair, and a top-down plot of the cameras.
+"""Pictures of what the pipeline did: matches of one pair, a top-down plot of the cameras, a 3D view of a model.
 
 Everything draws with matplotlib's Agg backend (no display needed) and either saves a PNG or draws
 into an ``Axes`` the caller owns, so notebooks and scripts share the same code.
@@ -203,4 +203,75 @@ def plot_cameras(cameras: pycolmap.Reconstruction | PoseMap, path_or_ax: str | P
     else:
         ax.text(0.5, 0.5, "no registered cameras", ha="center", va="center", transform=ax.transAxes)
     ax.grid(True, alpha=0.3)
+    return finish_figure(fig, path_or_ax, plt)
+
+
+def model_geometry(rec: pycolmap.Reconstruction, max_points: int = 30000, seed: int = 0) -> dict[str, np.ndarray]:
+    """What a 3D view of a model draws, in an up-aligned frame (z: the cameras' mean up vector): points
+    (at most ``max_points``, a seeded sample) with their colours in [0, 1], camera centres, and each
+    camera's frustum corners (four per camera, 8% of the scene's extent deep)."""
+    poses = poses_by_name(rec)
+    names, centres, views, ups = camera_centres(poses)
+    ground = top_down_basis(ups) if names else np.eye(3)[:2]
+    frame = np.vstack([ground, np.cross(ground[0], ground[1])])  # rows: world axes of the drawing frame
+    points = [(p.xyz, p.color) for _, p in rec.points3D.items()]
+    xyz = np.array([p for p, _ in points], np.float64).reshape(-1, 3)
+    rgb = np.array([c for _, c in points], np.float64).reshape(-1, 3) / 255.0
+    if len(xyz) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(xyz), max_points, replace=False))
+        xyz, rgb = xyz[keep], rgb[keep]
+    if len(xyz) >= 20:  # the far 2% of points would set the scale of the whole picture
+        lo, hi = np.percentile(xyz, 2, axis=0), np.percentile(xyz, 98, axis=0)
+        pad = 0.25 * (hi - lo)
+        inlier = np.all((xyz >= lo - pad) & (xyz <= hi + pad), axis=1)
+        xyz, rgb = xyz[inlier], rgb[inlier]
+    span = np.concatenate([xyz, centres]) if len(centres) else xyz
+    extent = float(np.ptp(span, axis=0).max()) if len(span) > 1 else 1.0
+    depth = 0.08 * (extent or 1.0)
+    corners = []
+    for name in names:
+        R, _ = poses[name]
+        cam = rec.find_image_with_name(name)
+        camera = rec.cameras[cam.camera_id]
+        w, h = camera.width, camera.height
+        f = float(camera.mean_focal_length())
+        rays = np.array([[-w / 2, -h / 2, f], [w / 2, -h / 2, f], [w / 2, h / 2, f], [-w / 2, h / 2, f]]) / f
+        corners.append(np.asarray(R).T @ (rays.T * depth))
+    corners_world = (np.stack(corners).transpose(0, 2, 1) + centres[:, None, :]) if corners else np.zeros((0, 4, 3))
+    return {"points": xyz @ frame.T, "colors": rgb, "centres": centres @ frame.T,
+            "corners": corners_world @ frame.T, "names": np.array(names)}
+
+
+def plot_model_3d(rec: pycolmap.Reconstruction, path_or_ax: str | Path | Axes, title: str | None = None,
+                  elev: float = 30.0, azim: float = -60.0) -> Path | None:
+    """A 3D picture of a model: its points in their colours and every camera as a small frustum, z up.
+
+    ``path_or_ax``: a PNG path (saved, path returned) or a 3D Axes (``projection="3d"``) to draw into."""
+    plt = pyplot()
+    g = model_geometry(rec)
+    fig = None
+    if isinstance(path_or_ax, (str, Path)):
+        fig = plt.figure(figsize=(8, 7))
+        ax = fig.add_subplot(projection="3d")
+    else:
+        ax = path_or_ax
+    ax.set_title(title or f"{len(g['centres'])} cameras, {len(g['points'])} points")
+    if len(g["points"]):
+        ax.scatter(*g["points"].T, c=g["colors"], s=0.6, depthshade=False, linewidths=0)
+    for c, quad in zip(g["centres"], g["corners"]):
+        loop = np.vstack([quad, quad[:1]])
+        ax.plot(*loop.T, color="tab:red", linewidth=0.8)
+        for corner in quad:
+            ax.plot(*np.stack([c, corner]).T, color="tab:red", linewidth=0.5)
+    span = np.concatenate([g["points"], g["centres"]]) if len(g["centres"]) else g["points"]
+    if len(span):
+        lo, hi = span.min(axis=0), span.max(axis=0)
+        centre, half = (lo + hi) / 2, 0.5 * max(float((hi - lo).max()), 1e-6)
+        for axis, setter in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+            setter(centre[axis] - half, centre[axis] + half)
+        ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("up")
     return finish_figure(fig, path_or_ax, plt)

@@ -53,8 +53,8 @@ def test_bad_values_are_refused_naming_key_value_and_what_is_allowed(override: s
 
 def test_a_file_with_a_bad_value_is_refused_with_its_name(tmp_path: Path) -> None:
     path = tmp_path / "bad.yaml"
-    path.write_text(f"base: {DEFAULT_CONFIG}\nmerge:\n  cell_px: zero\n")
-    with pytest.raises(ConfigError, match=r"bad.yaml: merge.cell_px='zero'"):
+    path.write_text(f"base: {DEFAULT_CONFIG}\nkeypoints:\n  cell_px: zero\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: keypoints.cell_px='zero'"):
         load_config(path)
 
 
@@ -91,7 +91,7 @@ class Tracked(dict):
 @pytest.mark.slow
 def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path, monkeypatch) -> None:
     from pipeline import database, mapping
-    from pipeline.reconstruct import run
+    from pipeline.runner import run
     from pipeline.synth import make_scene
 
     for module in (database, mapping):  # COLMAP's calls in this process, so that their reads are recorded too
@@ -105,7 +105,7 @@ def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path, m
     known = set(SCHEMA) | {k.rsplit(".", 1)[0] for k in SCHEMA} | {k.split(".")[0] for k in SCHEMA}
     known |= {".".join(k.split(".")[:2]) for k in SCHEMA}
     assert recorder.read, "the recorder saw no reads"
-    assert {"pairs.retrieval.top_k", "pairs.prematch.min_inliers", "verification.threshold_px", "mapping.seed",
+    assert {"pairs.retrieval.top_k", "pairs.prematch.min_inliers", "verification.threshold_px", "run.seed",
             "matcher.name", "matcher.sift", "cameras.focal_prior"} <= recorder.read
     unknown = sorted(recorder.read - known)
     assert not unknown, f"code reads config keys that configs/default.yaml does not have: {unknown}"

@@ -55,3 +55,24 @@ def test_fmatrix_missing_test_csv_is_a_clear_error(tmp_path: Path, caplog) -> No
     with caplog.at_level(logging.ERROR):
         code = main(["fmatrix", "--data", str(tmp_path), "--out", str(tmp_path / "o.csv"), "--matcher", "sift"])
     assert code == 2 and "test.csv not found" in caplog.text
+
+
+def test_the_seed_draws_other_samples_and_the_mask_keeps_the_input_order() -> None:
+    from pipeline.geometry import estimate_fundamental
+
+    rng = np.random.default_rng(0)
+    X = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(4, 8, 300)]  # points in front of both cameras
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    angle = np.deg2rad(8)
+    R = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    x0 = (K @ X.T).T
+    x1 = (K @ (R @ X.T + np.array([[-1.0], [0.1], [0.2]]))).T
+    pts0, pts1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    outliers = rng.random(300) < 0.3
+    pts1[outliers] = rng.uniform(0, 640, (outliers.sum(), 2))
+    results = {seed: estimate_fundamental(pts0, pts1, 1.0, 0.999, 10000, seed) for seed in (0, 1, 2)}
+    for _, mask in results.values():  # each mask is in the order of the input: the true inliers, not the others
+        assert mask[~outliers].mean() > 0.95 and mask[outliers].mean() < 0.05
+    assert not np.array_equal(results[0][0], results[1][0]) and not np.array_equal(results[1][0], results[2][0])
+    again = estimate_fundamental(pts0, pts1, 1.0, 0.999, 10000, 1)
+    assert np.array_equal(again[0], results[1][0]) and np.array_equal(again[1], results[1][1])  # deterministic

@@ -134,11 +134,15 @@ def test_retrieval_connect_flag_keeps_or_joins_separate_groups() -> None:
     assert len([p for p in pairs_from_similarity(names, sim, top_k=2) if (p[0] < "d") != (p[1] < "d")]) == 1
 
 
-def test_dataset_config_forces_several_models_and_unconnected_pairs() -> None:
-    config = load_config(None, ["imc2025.min_model_size=4", "mapping.multiple_models=false"])
+def test_the_imc2025_profile_applies_where_the_config_keeps_the_defaults() -> None:
+    config = load_config(None, ["mapping.multiple_models=false"])  # a default the profile also sets
     conf = dataset_config(config)
-    assert conf["mapping"]["multiple_models"] is True and conf["mapping"]["min_model_size"] == 4
     assert conf["pairs"]["retrieval"]["connect"] is False and config["pairs"]["retrieval"]["connect"] is True
+    assert conf["mapping"]["multiple_models"] is False  # set by the user: kept
+    assert dataset_config(load_config(None, []))["mapping"]["multiple_models"] is True
+    assert dataset_config(load_config(None, ["mapping.min_model_size=4"]))["mapping"]["min_model_size"] == 4
+    # scenes get the relaxed mapping pass, mixed IMC2025 folders do not (tests/test_mapping_robust.py says why)
+    assert config["mapping"]["relaxed_pass"] is True and conf["mapping"]["relaxed_pass"] is False
 
 
 def test_submission_rows_write_nan_for_outliers_and_every_row(tmp_path: Path) -> None:
@@ -251,7 +255,7 @@ def test_a_run_stopped_early_keeps_the_earlier_clusters(synth, first_run, tmp_pa
     with caplog.at_level(logging.WARNING):
         assert _reconstruct(synth.root, earlier, tmp_path / "work", "--stop-after", "pairs") == 0
     assert earlier.read_text() == text
-    assert any("was not finished: keeping its 24 clustered row(s)" in m for m in _one_line_errors(caplog))
+    assert any("was not finished: keeping its 24 row(s)" in m for m in _one_line_errors(caplog))
 
 
 # ---------------------------------------------------------------- bad input

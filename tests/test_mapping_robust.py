@@ -21,7 +21,7 @@ from pipeline.images import ImageInfo, read_survey
 from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
 from pipeline.io.pairs_file import read_pairs
 from pipeline.io.verified_h5 import read_verified
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 FAST = ["matcher.name=sift", "matcher.sift.max_size=640", "matcher.sift.max_keypoints=2000"]
@@ -103,8 +103,8 @@ def test_relaxed_pass_registers_an_image_the_strict_pass_rejects(verified_scene:
     db = _database(verified_scene, weak, 12, tmp_path / "weak.db")  # 12 < min_num_matches (15): pairs unused
     images = verified_scene / "data/train/synthetic/box-scene/images"
     conf = load_config(None, FAST)["mapping"]
-    strict = mapping.run({**conf, "relaxed_pass": False}, db, images, tmp_path / "strict")
-    relaxed = mapping.run({**conf, "relaxed_pass": True}, db, images, tmp_path / "relaxed")
+    strict = mapping.run({**conf, "relaxed_pass": False}, 0, db, images, tmp_path / "strict")
+    relaxed = mapping.run({**conf, "relaxed_pass": True}, 0, db, images, tmp_path / "relaxed")
     assert strict[0].num_reg_images() == 9 and weak not in {im.name for im in strict[0].images.values()}
     assert relaxed[0].num_reg_images() == 10 and weak in {im.name for im in relaxed[0].images.values() if im.has_pose}
 
@@ -114,8 +114,8 @@ def test_several_attempts_keep_the_best_seed(verified_scene: Path, tmp_path: Pat
     db = _database(verified_scene, None, 0, tmp_path / "db.db")
     images = verified_scene / "data/train/synthetic/box-scene/images"
     conf = load_config(None, FAST)["mapping"]
-    single = [mapping.model_score(mapping.run({**conf, "seed": k}, db, images, tmp_path / f"seed{k}")) for k in range(3)]
-    best = mapping.model_score(mapping.run({**conf, "attempts": 3}, db, images, tmp_path / "three"))
+    single = [mapping.model_score(mapping.run({**conf, "attempts": 1}, k, db, images, tmp_path / f"seed{k}")) for k in range(3)]
+    best = mapping.model_score(mapping.run({**conf, "attempts": 3}, 0, db, images, tmp_path / "three"))
     assert best == max(single)
     shutil.rmtree(tmp_path / "three")
 
@@ -142,15 +142,15 @@ def test_models_split_by_a_weak_link_are_merged(verified_scene: Path, tmp_path: 
     # mapper cannot cross; the merge aligns the halves through those weak matches.
     db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "split.db")
     images = verified_scene / "data/train/synthetic/box-scene/images"
-    conf = load_config(None, FAST)["mapping"]
-    split = mapping.run({**conf, "merge_models": False}, db, images, tmp_path / "split")
-    merged = mapping.run({**conf, "merge_models": True}, db, images, tmp_path / "merged")
+    conf = {**load_config(None, FAST)["mapping"], "relaxed_pass": False}  # the merge alone (the relaxed pass joins too)
+    split = mapping.run({**conf, "merge_models": False}, 0, db, images, tmp_path / "split")
+    merged = mapping.run({**conf, "merge_models": True}, 0, db, images, tmp_path / "merged")
     assert len(split) == 2 and sorted(m.num_reg_images() for m in split.values()) == [5, 5]
     assert len(merged) == 1 and merged[0].num_reg_images() == 10
     labels = verified_scene / "data/train/train_labels.csv"
     assert _max_relative_rotation_error(merged[0], labels) < 1.0
     # A second run gives the same merged model (seeded alignment, one-thread adjustment).
-    again = mapping.run({**conf, "merge_models": True}, db, images, tmp_path / "again")
+    again = mapping.run({**conf, "merge_models": True}, 0, db, images, tmp_path / "again")
     assert mapping.poses_by_name(again[0]).keys() == mapping.poses_by_name(merged[0]).keys()
     for name, (R, t) in mapping.poses_by_name(again[0]).items():
         assert np.array_equal(R, mapping.poses_by_name(merged[0])[name][0]) and np.array_equal(t, mapping.poses_by_name(merged[0])[name][1])
@@ -162,8 +162,26 @@ def test_models_joined_only_by_wrong_matches_stay_apart(verified_scene: Path, tm
     part = set(names[:5])
     db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "wrong.db", scramble=True)
     images = verified_scene / "data/train/synthetic/box-scene/images"
-    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m")
+    conf = {**load_config(None, FAST)["mapping"], "merge_models": True, "relaxed_pass": False}  # the merge's judgement
+    models = mapping.run(conf, 0, db, images, tmp_path / "m")
     assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
+
+
+@pytest.mark.slow
+def test_the_relaxed_pass_registers_through_wrong_links(verified_scene: Path, tmp_path: Path) -> None:
+    """Why the IMC2025 profile turns mapping.relaxed_pass off: where two halves are joined only by wrong matches, the
+    merge keeps them apart, but the relaxed pass registers the other half through them, at wrong poses."""
+    names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
+    part = set(names[:5])
+    db = _database(verified_scene, lambda p: (p[0] in part) != (p[1] in part), 12, tmp_path / "wrong.db", scramble=True)
+    images = verified_scene / "data/train/synthetic/box-scene/images"
+    labels = verified_scene / "data/train/train_labels.csv"
+    conf = {**load_config(None, FAST)["mapping"], "merge_models": True}
+    apart = mapping.run({**conf, "relaxed_pass": False}, 0, db, images, tmp_path / "apart")
+    joined = mapping.run({**conf, "relaxed_pass": True}, 0, db, images, tmp_path / "joined")
+    assert sorted(m.num_reg_images() for m in apart.values()) == [5, 5]
+    assert all(_max_relative_rotation_error(m, labels) < 1.0 for m in apart.values())
+    assert joined[0].num_reg_images() == 10 and _max_relative_rotation_error(joined[0], labels) > 30.0
 
 
 @pytest.mark.slow
@@ -181,7 +199,7 @@ def test_a_failed_merge_keeps_the_models(verified_scene: Path, tmp_path: Path, m
         raise RuntimeError("Check failed: triangulation")
 
     monkeypatch.setattr(merging.pycolmap, "triangulate_points", failing)  # in this process: not isolated
-    models = mapping.run({**load_config(None, FAST)["mapping"], "merge_models": True}, db, images, tmp_path / "m",
-                         isolated=False)
+    conf = {**load_config(None, FAST)["mapping"], "merge_models": True, "relaxed_pass": False}
+    models = mapping.run(conf, 0, db, images, tmp_path / "m", isolated=False)
     assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
     assert all(isinstance(m, pycolmap.Reconstruction) for m in models.values())

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import re
 import shutil
 from pathlib import Path
 
@@ -117,14 +118,14 @@ def test_submission_has_every_row_and_correct_poses(kaggle: Path, executed: nbfo
 
 def test_pictures_written_and_displayed(kaggle: Path, executed: nbformat.NotebookNode) -> None:
     pictures = kaggle / "kaggle" / "working" / "pictures"
-    for name in ("matches.png", "cameras-synthetic-box-scene.png"):
+    for name in ("matches.png", "cameras-synthetic-box-scene.png", "model3d-synthetic-box-scene.png"):
         assert (pictures / name).stat().st_size > 10_000, name
     assert not (pictures / "topics.png").exists()  # TopicFM fell back to SIFT: no topic picture
     cells = {c.id: c for c in executed.cells}
     for cell_id in ("matches", "cameras"):
         assert any("image/png" in o.get("data", {}) for o in cells[cell_id].outputs), cell_id
     assert "no topic picture: matcher sift (TopicFM weights not found" in _text(cells["topics"])
-    assert "| synthetic/box-scene | full |" in "".join(
+    assert "synthetic/box-scene: level full" in "".join(
         o.get("data", {}).get("text/markdown", "") for o in cells["run"].outputs
     )
 
@@ -141,20 +142,46 @@ def test_top_down_view_is_perpendicular_to_the_cameras_up_direction(kaggle: Path
     assert plot_cameras(poses, kaggle / "gt-cameras.png").stat().st_size > 10_000
 
 
-@pytest.fixture(scope="module")
-def executed_imc2025(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, nbformat.NotebookNode]:
-    """The notebook run on a synthetic IMC2025 competition folder (flat mixed dataset, sample submission)."""
+def _kaggle_2025(root: Path) -> Path:
+    """A Kaggle input tree as IMC2025 ships it, read-only: image-matching-challenge-2025/{test/<dataset>/*.png,
+    sample_submission.csv, train_labels.csv, train_thresholds.csv} (labels at the root), and TopicFM weights
+    mounted as a Kaggle Model (topicfm/pytorch/fast/1/topicfm_fast.safetensors). Returns /kaggle/input."""
+    from safetensors.numpy import save_file
+
     from pipeline.synth import make_imc2025
 
-    root = tmp_path_factory.mktemp("kaggle2025")
-    competition = root / "kaggle" / "input" / "image-matching-challenge-2025"
-    make_imc2025(competition, n_scenes=2, n_distractors=3, images_per_scene=6, seed=0, sample_submission=True)
+    made = make_imc2025(root / "made", n_scenes=2, n_distractors=3, images_per_scene=6, seed=0, sample_submission=True)
+    kaggle_input = root / "kaggle" / "input"
+    competition = kaggle_input / "image-matching-challenge-2025"
+    shutil.copytree(made.root / "train" / made.dataset, competition / "test" / made.dataset)
+    for name in ("sample_submission.csv", "train_labels.csv", "train_thresholds.csv"):
+        source = made.root / name if (made.root / name).is_file() else made.root / "train" / name
+        shutil.copy(source, competition / name)
+    model = kaggle_input / "topicfm" / "pytorch" / "fast" / "1"
+    model.mkdir(parents=True)
+    save_file({"unused": np.zeros(1, np.float32)}, str(model / "topicfm_fast.safetensors"))
     (root / "kaggle" / "working").mkdir()
+    for path in sorted(kaggle_input.rglob("*"), reverse=True):  # inputs are read-only on Kaggle
+        path.chmod(0o555 if path.is_dir() else 0o444)
+    return kaggle_input
+
+
+def _tree(root: Path) -> dict[str, tuple[int, str]]:
+    """Every file under ``root`` with its size and SHA-1."""
+    import hashlib
+
+    return {str(p.relative_to(root)): (p.stat().st_size, hashlib.sha1(p.read_bytes()).hexdigest())
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _run_2025(root: Path, budget_hours: str) -> tuple[Path, nbformat.NotebookNode, dict]:
+    kaggle_input = _kaggle_2025(root)
+    before = _tree(kaggle_input)
     env = {
-        "PIPELINE_KAGGLE_INPUT": str(root / "kaggle" / "input"), "PIPELINE_WHEELS": str(root / "no-wheelhouse"),
+        "PIPELINE_KAGGLE_INPUT": str(kaggle_input), "PIPELINE_WHEELS": str(root / "no-wheelhouse"),
         "PIPELINE_REPO": str(REPO), "PIPELINE_CONFIG": str(REPO / "configs" / "fast_cpu.yaml"), "PIPELINE_MATCHER": "sift",
         "PIPELINE_OVERRIDES": "matcher.sift.max_keypoints=2000", "PIPELINE_WORK": str(root / "work"),
-        "PIPELINE_OUT": str(root / "kaggle" / "working" / "submission.csv"), "PIPELINE_BUDGET_HOURS": "1",
+        "PIPELINE_OUT": str(root / "kaggle" / "working" / "submission.csv"), "PIPELINE_BUDGET_HOURS": budget_hours,
     }
     with pytest.MonkeyPatch.context() as mp:
         for key, value in env.items():
@@ -163,6 +190,14 @@ def executed_imc2025(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, nb
             mp.delenv(key, raising=False)
         nb = nbformat.read(NOTEBOOK, as_version=4)
         NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(root)}}).execute()
+    assert _tree(kaggle_input) == before  # nothing under /kaggle/input was written
+    return root, nb, before
+
+
+@pytest.fixture(scope="module")
+def executed_imc2025(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, nbformat.NotebookNode]:
+    """The Kaggle dry run: the notebook on an IMC2025 competition folder laid out as Kaggle mounts it."""
+    root, nb, _ = _run_2025(tmp_path_factory.mktemp("kaggle2025"), "1")
     return root, nb
 
 
@@ -172,9 +207,31 @@ def test_imc2025_data_runs_through_the_notebook(executed_imc2025) -> None:
     assert not [o for c in code for o in c.outputs if o.output_type == "error"]
     competition = root / "kaggle" / "input" / "image-matching-challenge-2025"
     out = root / "kaggle" / "working" / "submission.csv"
-    result = evaluate(competition / "train" / "train_labels.csv", competition / "train" / "train_thresholds.csv", out,
-                      metric="imc2025")
+    result = evaluate(competition / "train_labels.csv", competition / "train_thresholds.csv", out, metric="imc2025")
     assert result["mean"] >= 0.9, result
     cells = {c.id: c for c in nb.cells}
+    install = _text(cells["install"])  # the weights found in the Kaggle Models mount, and the rule, printed first
+    assert "topicfm/pytorch/fast/1/topicfm_fast.safetensors" in install, install
+    scores = "".join(o.get("data", {}).get("text/markdown", "") for o in cells["run"].outputs)
+    assert "IMC2025 score" in scores and f"{result['datasets']['synthetic']:.4f}" in scores  # labels found at the root
     assert "rows present and well-formed" in _text(cells["validate"])
-    assert any("image/png" in o.get("data", {}) for o in cells["cameras"].outputs)  # the cluster graph
+    pngs = [o for o in cells["cameras"].outputs if "image/png" in o.get("data", {})]
+    pictures = root / "kaggle" / "working" / "pictures"
+    clusters = sorted(pictures.glob("model3d-*.png"))  # a 3D view per cluster model: at least the two scenes
+    assert len(clusters) >= 2 and len(pngs) == len(clusters) + len(list(pictures.glob("clusters-*.png")))
+
+
+TIGHT_HOURS = 0.003  # 10.8 s: less than the full settings need here (the budget steps them down)
+MARGIN_S = 10.0  # what the notebook may run past its budget: the cells after the run, and a minimal mapping
+
+
+def test_a_budget_smaller_than_the_work_ends_in_time_with_every_row(tmp_path: Path) -> None:
+    root, nb, _ = _run_2025(tmp_path, str(TIGHT_HOURS))
+    cells = {c.id: c for c in nb.cells}
+    assert not [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
+    report = "".join(o.get("data", {}).get("text/markdown", "") for o in cells["run"].outputs)
+    assert "synthetic: level" in report and "synthetic: level full" not in report  # cheaper settings were chosen
+    validate = _text(cells["validate"])
+    assert "all 15 rows present and well-formed" in validate
+    done, budget = map(float, re.search(r"notebook done at (\d+)s of a (\d+)s budget", validate).groups())
+    assert budget == round(TIGHT_HOURS * 3600) and done <= budget + MARGIN_S, validate

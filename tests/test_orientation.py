@@ -12,7 +12,7 @@ from pipeline.config import load_config
 from pipeline.evaluate import evaluate
 from pipeline.images import upright, upright_to_stored
 from pipeline.orientation import detect, relative_turns, solve_turns
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 FAST = ["matcher.name=sift", "matcher.sift.max_keypoints=2000", "matcher.sift.max_size=640", "mapping.num_threads=1"]

@@ -21,7 +21,7 @@ from pipeline.io.pairs_file import read_pairs, write_pairs
 from pipeline.matchers import topicfm as topicfm_matcher
 from pipeline.pairs import pairs_from_similarity, select_pairs
 from pipeline.pairs.prematch import prematch_pairs
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import SynthScene, covisible_pairs, make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop

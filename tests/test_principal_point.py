@@ -14,7 +14,7 @@ from pipeline import principal_point
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate
 from pipeline.mapping import load_models
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 from pipeline.synth.geometry import look_at
 
@@ -133,7 +133,8 @@ def test_off_centre_scene_is_reconstructed_with_its_principal_point(tmp_path: Pa
     scores, pps = {}, {}
     for refine in ("false", "true"):
         out = tmp_path / f"{refine}.csv"
-        config = load_config(None, ["matcher.name=sift", f"mapping.principal_point.refine={refine}"])
+        mode = "where_determined" if refine == "true" else "centre"
+        config = load_config(None, ["matcher.name=sift", f"mapping.principal_point.mode={mode}"])
         run(tmp_path / "data", out, config, tmp_path / "work")
         scores[refine] = evaluate(labels, thresholds, out, metric="imc2023")["mean"]
         cameras = load_models(tmp_path / "work/synthetic/box-scene/sparse")[0].cameras

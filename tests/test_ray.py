@@ -16,7 +16,7 @@ from pipeline import match_pairs, ray_matching
 from pipeline.config import load_config
 from pipeline.io.matches_h5 import MATCH_KEYS, MatchesWriter
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.timeout(420)  # never hang: a local Ray instance + two reconstructions at most
@@ -138,11 +138,11 @@ def test_an_interrupted_ray_run_resumes_exactly_and_across_executors(scene8: Pat
     assert not out.exists() and out.with_name(out.name + ".partial").exists()
     # the local executor picks up the Ray run's partial file (its 6 pairs, in completion order, plus 4 more)...
     subset = calls + [p for p in pairs if p not in calls][:4]
-    assert match_pairs.run(matcher, image_dir, subset, out, identities) == {"matched": 4, "failed": 0, "resumed": 6}
+    assert match_pairs.run(matcher, image_dir, subset, out, identities) == {"matched": 4, "failed": 0, "resumed": 6, "skipped": 0}
     # ...and the Ray executor the local one's, shipping the image bytes through the object store this time
     counts = ray_matching.run(conf["matcher"], image_dir, pairs, out, identities,
                               {**conf["run"]["ray"], "ship_images": True}, signature=matcher.signature())
-    assert counts == {"matched": 18, "failed": 0, "resumed": 10}
+    assert counts == {"matched": 18, "failed": 0, "resumed": 10, "skipped": 0}
     assert_same_matches(out, matches_file(local_run))
 
 
@@ -158,7 +158,7 @@ def test_an_unreadable_image_fails_its_pairs_as_locally(scene8: Path, tmp_path: 
     local = match_pairs.run(matcher, broken, pairs, tmp_path / "local.h5")
     remote = ray_matching.run(conf["matcher"], broken, pairs, tmp_path / "ray.h5", None, conf["run"]["ray"],
                               signature=matcher.signature())
-    assert local == remote == {"matched": 21, "failed": 7, "resumed": 0}
+    assert local == remote == {"matched": 21, "failed": 7, "resumed": 0, "skipped": 0}
     assert_same_matches(tmp_path / "ray.h5", tmp_path / "local.h5")
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop

@@ -19,7 +19,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import load_config
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 from tests.cli_helpers import REPO, cli, copy_data, registered_rows, scene_images
 

@@ -32,7 +32,7 @@ from pipeline.config import ConfigError, load_config
 from pipeline.failures import fatal_io_error
 from pipeline.images import MAX_IMAGE_PIXELS, ImageError, read_exif, read_image, survey_images
 from pipeline.paths import UnsafePathError, check_name, inside, remove_tree
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 from tests.cli_helpers import REPO, cli, copy_data, registered_rows, scene_images
 

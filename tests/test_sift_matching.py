@@ -18,7 +18,7 @@ from pipeline.evaluate import evaluate
 from pipeline.matchers import bf16_search
 from pipeline.matchers.nn_matching import DenseSearch, _normalised, exact_matches, match_descriptors
 from pipeline.matchers.sift import SiftFeatures, SiftMatcher
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 

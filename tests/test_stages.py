@@ -73,7 +73,7 @@ def test_overrides_parse_yaml_values_and_reject_unknown_keys() -> None:
     with pytest.raises(ConfigError, match="no key 'nope'"):
         apply_overrides(config, ["mapping.nope=1"])
     with pytest.raises(ConfigError, match="section.key=value"):
-        apply_overrides(config, ["mapping.seed"])
+        apply_overrides(config, ["run.seed"])
 
 
 def test_pair_done_requires_complete_flag(tmp_path: Path) -> None:

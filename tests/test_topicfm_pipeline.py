@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.reconstruct import run
+from pipeline.runner import run
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
@@ -42,7 +42,7 @@ def test_topicfm_runs_every_stage_with_original_pixel_keypoints(topicfm_fixtures
                     assert (kp >= -0.5).all() and (kp[:, 0] <= w - 0.5).all() and (kp[:, 1] <= h - 0.5).all()
     assert n > 0  # the network (untrained reduced widths) still finds coarse matches at threshold 0.1
     with h5py.File(work / "keypoints.h5") as fh:
-        assert fh.attrs["cell_px"] == config["merge"]["cell_px"]  # detector-free: merged on the grid
+        assert fh.attrs["cell_px"] == config["keypoints"]["cell_px"]  # detector-free: merged on the grid
     assert len(out.read_text().splitlines()) == 1 + 4
     summary2 = run(tmp_path / "data", out, config, work=tmp_path / "work")
     assert set(summary2.scenes[0].status.values()) == {"cached"}

@@ -48,6 +48,11 @@ class DatasetInput:
     names: list[str] = field(default_factory=list)  # image files to reconstruct, sorted
     problems: list[str] = field(default_factory=list)
 
+    @property
+    def key(self) -> str:
+        """The dataset's name (the unit key of a run)."""
+        return self.dataset
+
     def scene(self, scene: str | None = None, names: list[str] | None = None) -> SceneInput:
         """The dataset (or the subset ``names`` of it) as one scene for ``reconstruct_scene``."""
         chosen = self.names if names is None else names

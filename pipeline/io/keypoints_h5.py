@@ -9,6 +9,7 @@ matchers).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -40,10 +41,23 @@ def read_keypoints(path: Path) -> dict[str, np.ndarray]:
         return {name: fh["keypoints"][name][()] for name in fh["keypoints"]}
 
 
-def read_merged_matches(path: Path, pairs: list[Pair]) -> dict[Pair, np.ndarray]:
-    """Merged matches (uint32 (M, 2) keypoint indices) of the ``pairs`` present in ``keypoints.h5``."""
+def read_scores(path: Path) -> dict[str, np.ndarray]:
+    """Each merged keypoint's score (its best match's confidence), by image name."""
+    with read_h5(path) as fh:
+        if "scores" not in fh:
+            return {}
+        return {name: fh["scores"][name][()] for name in fh["scores"]}
+
+
+def read_merged_matches(path: Path, pairs: list[Pair], with_scores: bool = False) -> Any:
+    """Merged matches (uint32 (M, 2) keypoint indices) of the ``pairs`` present in ``keypoints.h5``; with
+    ``with_scores``, also their confidences (float32 (M,)), as a second dict."""
     with read_h5(path) as fh:
         if "matches" not in fh:
-            return {}
+            return ({}, {}) if with_scores else {}
         group = fh["matches"]
-        return {(a, b): group[a][b][()] for a, b in pairs if a in group and b in group[a]}
+        found = [(a, b) for a, b in pairs if a in group and b in group[a]]
+        matches = {(a, b): group[a][b][()] for a, b in found}
+        if not with_scores:
+            return matches
+        return matches, {(a, b): fh["match_scores"][a][b][()] for a, b in found}

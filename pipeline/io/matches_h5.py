@@ -4,7 +4,10 @@
 pixel centres at integer coordinates) and ``confidence`` (float32 (N,)). A pair group counts only
 when its attribute ``complete`` is set and its attribute ``images`` equals the identity of its two
 images (so a changed image invalidates exactly its pairs). The file attribute ``signature`` is the
-matcher's settings; a file made with other settings is never extended.
+matcher's settings; a file made with other settings is never extended. The attribute ``facts`` (JSON)
+holds what the stages after matching need to know of the matcher, so that they read it from this
+file and never ask a matcher: ``shares_keypoints`` (its detections serve every pair: merged exactly,
+without a grid) and ``max_size`` (the longest side it matched images at, null: as stored).
 """
 
 from __future__ import annotations
@@ -60,7 +63,8 @@ class MatchesWriter:
     ``close`` renames the partial file into place.
     """
 
-    def __init__(self, path: Path, signature: str) -> None:
+    def __init__(self, path: Path, signature: str, facts: dict | None = None) -> None:
+        self.facts = json.dumps(facts or {}, sort_keys=True)
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -79,6 +83,7 @@ class MatchesWriter:
             self.partial.unlink()
         fh = h5py.File(self.partial, "w")
         fh.attrs["signature"] = signature
+        fh.attrs["facts"] = self.facts
         return fh
 
     def done(self, a: str, b: str, identity: str | None = None) -> bool:
@@ -133,6 +138,12 @@ def _signature_of(path: Path) -> str | None:
             return sig if isinstance(sig, str) else None
     except OSError:
         return None
+
+
+def read_facts(path: Path) -> dict:
+    """The ``facts`` attribute of a matches file (see the module docstring)."""
+    with read_h5(path) as fh:
+        return json.loads(str(fh.attrs.get("facts", "{}")))
 
 
 def read_matches(path: Path, pairs: list[Pair], identities: dict[str, str] | None = None) -> dict[Pair, dict[str, np.ndarray]]:

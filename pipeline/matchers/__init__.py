@@ -1,7 +1,8 @@
 """Matchers behind one interface: ``load_matcher(name, **options)``.
 
 ``topicfm``: TopicFM-fast / TopicFM+ (weights from a checkpoint path); ``sift``: OpenCV SIFT or
-RootSIFT with mutual nearest neighbours and the ratio test. Options and their defaults are the
+RootSIFT with mutual nearest neighbours and the ratio test; ``hloc``: keypoints and matches another
+tool wrote in hloc's files. Options and their defaults are the
 ``matcher.<name>`` section of ``configs/default.yaml``.
 """
 
@@ -22,6 +23,10 @@ def load_matcher(name: str, **options: Any) -> Matcher:
         from pipeline.matchers.topicfm import TopicFMMatcher  # imports torch: only when asked for
 
         return TopicFMMatcher(**options)
+    if name == "hloc":
+        from pipeline.matchers.hloc import HlocMatcher
+
+        return HlocMatcher(**options)
     raise ValueError(f"unknown matcher {name!r}; choose one of {', '.join(MATCHERS)}")
 
 

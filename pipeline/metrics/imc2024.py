@@ -17,6 +17,18 @@ from pipeline.metrics.rotations import camera_centres
 
 MIN_CAMERAS = 3
 """Cameras of the minimal model, discounted from every threshold's count (``to_dec``)."""
+# The official metric's per-scene camera-centre thresholds (metres): IMC2024 ships no thresholds file, they
+# are written in its metric code. Scenes it does not list take the default row (that of every non-transparent scene).
+SCENE_THRESHOLDS: dict[str, tuple[float, ...]] = {
+    "multi-temporal-temple-baalshamin": (0.025, 0.05, 0.1, 0.2, 0.5, 1.0),
+    "pond": (0.025, 0.05, 0.1, 0.2, 0.5, 1.0),
+    "transp_obj_glass_cylinder": (0.0025, 0.005, 0.01, 0.02, 0.05, 0.1),
+    "transp_obj_glass_cup": (0.0025, 0.005, 0.01, 0.02, 0.05, 0.1),
+    "church": (0.025, 0.05, 0.1, 0.2, 0.5, 1.0),
+    "lizard": (0.025, 0.05, 0.1, 0.2, 0.5, 1.0),
+    "dioscuri": (0.025, 0.05, 0.1, 0.2, 0.5, 1.0),
+}
+DEFAULT_THRESHOLDS = (0.025, 0.05, 0.1, 0.2, 0.5, 1.0)
 _EPS = np.finfo(float).eps * 4.0
 _WORK_ITEMS = 2_000_000  # triplets x cameras x thresholds evaluated per chunk
 

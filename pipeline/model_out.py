@@ -1,0 +1,144 @@
+"""``reconstruct --model-out MODEL``: a scene's COLMAP models as a user takes them away.
+
+For one scene, ``MODEL`` receives:
+
+* ``sparse/<k>/``: every model of the scene, largest first (``sparse/0`` is the one the submission
+  uses), each in COLMAP's binary files and, beside them, its text files;
+* ``points.ply``: the points of ``sparse/0``, coloured from the images;
+* ``view.png`` (a 3D picture of the cameras and points, needs no browser) and ``view.html`` (the same,
+  turnable with the mouse: one self-contained file, :mod:`pipeline.viewer_html`);
+* ``summary.json`` and ``summary.txt``: per model, registered images, points, mean reprojection error,
+  mean track length and observations per image.
+
+A scene that gave no model leaves its folder as an earlier run left it.
+
+Several scenes (or IMC2025 datasets, whose models are clusters) go to ``MODEL/<dataset>/<scene>/``.
+Everything is built in a hidden folder inside ``MODEL`` and moved into place only when complete; a
+rerun replaces the files it writes and nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import pycolmap
+
+from pipeline.atomic import write_text_atomic
+from pipeline.mapping import load_models
+from pipeline.paths import UnsafePathError, inside, is_within, remove_tree
+from pipeline.viewer_html import write_viewer
+from pipeline.visualize import plot_model_3d
+
+logger = logging.getLogger(__name__)
+
+WRITTEN = ("sparse", "points.ply", "view.png", "view.html", "summary.json", "summary.txt")
+
+
+@dataclass
+class ModelStats:
+    """What one model holds."""
+
+    index: int  # k of sparse/<k> (0: the largest)
+    registered: int
+    images: int  # images of the scene
+    points: int
+    mean_reprojection_error_px: float
+    mean_track_length: float
+    mean_observations_per_image: float
+
+    def line(self) -> str:
+        """One line for the console."""
+        return (f"sparse/{self.index}: {self.registered}/{self.images} images registered, {self.points} points, "
+                f"reprojection error {self.mean_reprojection_error_px:.3f} px, track length {self.mean_track_length:.2f}, "
+                f"{self.mean_observations_per_image:.0f} observations per image")
+
+
+def model_stats(index: int, rec: pycolmap.Reconstruction, images: int) -> ModelStats:
+    """The statistics of one model (``images``: how many the scene has)."""
+    empty = rec.num_points3D() == 0
+    return ModelStats(index, rec.num_reg_images(), images, rec.num_points3D(),
+                      0.0 if empty else round(float(rec.compute_mean_reprojection_error()), 4),
+                      0.0 if empty else round(float(rec.compute_mean_track_length()), 3),
+                      0.0 if empty else round(float(rec.compute_mean_observations_per_reg_image()), 1))
+
+
+def check_model_out(model_out: Path, data: Path, work: Path) -> None:
+    """UnsafePathError when ``--model-out`` lies inside the input (its files would be read as photos on the
+    next run) or is the work folder or the input itself."""
+    if is_within(model_out, data):
+        raise UnsafePathError(f"--model-out {model_out}: lies inside the input folder {data}; choose a folder outside it")
+    if is_within(work, model_out) or is_within(data, model_out):
+        raise UnsafePathError(f"--model-out {model_out}: holds the work folder or the input; choose a folder of its own")
+
+
+def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: str,
+                protect: list[Path] = ()) -> list[ModelStats]:
+    """Write the models of ``sparse`` (a scene's ``WORK/.../sparse``) into ``out`` as the module docstring
+    says; ``images``: how many the scene has; returns the statistics of each model, largest first."""
+    models = load_models(sparse)
+    order = sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
+    if not order:  # what an earlier run wrote there stays: a failed rerun never leaves less
+        logger.warning("%s: no model was reconstructed; %s is left as it was", title, out)
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    staging = inside(out, f".model-partial-{os.getpid()}", what="the model staging folder")
+    remove_tree(staging, out, protect)
+    staging.mkdir()
+    stats = []
+    for index, key in enumerate(order):
+        rec = models[key]
+        rec.extract_colors_for_all_images(str(image_dir))
+        folder = staging / "sparse" / str(index)
+        folder.mkdir(parents=True)
+        rec.write_binary(str(folder))
+        rec.write_text(str(folder))
+        stats.append(model_stats(index, rec, images))
+        if index == 0:
+            rec.export_PLY(str(staging / "points.ply"))
+            plot_model_3d(rec, staging / "view.png", title=f"{title}: {rec.num_reg_images()} cameras, "
+                                                             f"{rec.num_points3D()} points")
+            write_viewer(rec, staging / "view.html", title)
+    (staging / "summary.json").write_text(json.dumps({"scene": title, "models": [asdict(s) for s in stats]}, indent=1))
+    (staging / "summary.txt").write_text("\n".join([title, *(s.line() for s in stats)]) + "\n")
+    for name in WRITTEN:  # each file replaced whole; an old model's extra files go with it
+        target = out / name
+        if (staging / name).exists():
+            if target.is_dir() and not target.is_symlink():
+                remove_tree(target, out, protect)
+            os.replace(staging / name, target)
+        elif os.path.lexists(target):
+            remove_tree(target, out, protect)
+    remove_tree(staging, out, protect)
+    return stats
+
+
+def model_units(results: list, image_dirs: dict[str, Path]) -> list[tuple[str, Path, Path, int]]:
+    """The (key, sparse folder, image folder, images) of every scene run among a run's ``results`` that
+    made a model; ``image_dirs``: each unit's image folder by unit key (an IMC2025 dataset's scene runs,
+    its whole dataset and its components, share the dataset's)."""
+    units = []
+    for result in results:
+        for scene in getattr(result, "scenes", None) or [result]:
+            if scene.model_dir:
+                units.append((scene.key, Path(scene.model_dir).parent, image_dirs[result.key], scene.images))
+    return units
+
+
+def write_models(units: list[tuple[str, Path, Path, int]], model_out: Path, protect: list[Path] = ()) -> dict[str, list[ModelStats]]:
+    """``units``: (key, sparse folder, image folder, images) per scene; one scene writes into ``model_out``
+    itself, several into ``model_out/<key>``. Returns the statistics per key; writes ``model_out/summary.txt``
+    too when there are several."""
+    found = {}
+    for key, sparse, image_dir, images in units:
+        target = model_out if len(units) == 1 else inside(model_out, *key.split("/"), what=f"the model folder of {key}")
+        found[key] = write_model(sparse, image_dir, target, images, key, protect)
+        for s in found[key]:
+            logger.info("%s: %s", key, s.line())
+    if len(units) > 1:
+        lines = [f"{key}: {s.line()}" for key, stats in found.items() for s in stats]
+        write_text_atomic(model_out / "summary.txt", "\n".join(lines) + "\n")
+    return found
