@@ -43,12 +43,13 @@ def export_hloc(scene_work: Path, out: Path, verified: bool = False) -> dict[str
     pairs = read_pairs(scene_work / "pairs.txt")
     keypoints = read_keypoints(scene_work / "keypoints.h5")
     scores = read_scores(scene_work / "keypoints.h5")
-    if verified:
-        kept = read_verified(scene_work / "verified.h5")
-        matches = {p: inliers for p, (_, inliers) in kept.items()}
-        match_scores = {p: scores[p[0]][m[:, 0]] for p, m in matches.items()}
-    else:
-        matches, match_scores = read_merged_matches(scene_work / "keypoints.h5", pairs, with_scores=True)
+    matches, match_scores = read_merged_matches(scene_work / "keypoints.h5", pairs, with_scores=True)
+    if verified:  # the inliers, each with its match's confidence (one match per image-0 keypoint in a pair)
+        kept = {p: inliers for p, (_, inliers) in read_verified(scene_work / "verified.h5").items()}
+        for p, inliers in kept.items():
+            row = {int(k): n for n, k in enumerate(matches[p][:, 0])}
+            match_scores[p] = match_scores[p][[row[int(k)] for k in inliers[:, 0]]]
+        matches, match_scores = kept, {p: match_scores[p] for p in kept}
     out.mkdir(parents=True, exist_ok=True)
     write_features(out / "features.h5", keypoints, scores, {n: (i.width, i.height) for n, i in infos.items() if n in keypoints})
     write_matches(out / "matches.h5", matches, match_scores, {n: len(k) for n, k in keypoints.items()})

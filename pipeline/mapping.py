@@ -220,7 +220,7 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
         ba_options = _ba_options(conf)
         for k in list(models):
             models[k], _ = principal_point.refine(models[k], ba_options, float(pp["max_sigma"]), int(pp["min_images"]))
-    models = _ordered(models)
+    models = largest_first(models)
     remove_tree(scratch, partial)
     # Write every model ourselves so sparse/<k>/ always matches the returned dict.
     for k, rec in models.items():
@@ -234,7 +234,7 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     return {"time_limited": clock.limited, "mapper_models": mapper_sizes}
 
 
-def _ordered(models: Models) -> Models:
+def largest_first(models: Models) -> Models:
     """Models renumbered 0, 1, ... by registered images (most first; ties keep their order)."""
     order = sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
     return {i: models[k] for i, k in enumerate(order)}

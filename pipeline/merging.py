@@ -23,7 +23,9 @@ from the best model's estimate (logged when the focal lengths differ by more tha
 
 from __future__ import annotations
 
+import itertools
 import logging
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -191,6 +193,27 @@ def _merge_one(
     return merged
 
 
+def _merge_next(pool: list, versions: list[int], failed: set[tuple[int, int]], fresh: Iterator[int],
+                attempt: Callable) -> bool:
+    """Make the first merge left in ``pool`` (largest first) in place: a model with nothing of its own is
+    dropped, a pair not yet failed at these versions is tried with ``attempt``; False when none is left."""
+    for i in range(len(pool)):
+        for j in range(i + 1, len(pool)):
+            if (versions[i], versions[j]) in failed:
+                continue
+            if _registered(pool[j]) <= _registered(pool[i]):  # nothing of its own: dropped, the target unchanged
+                del pool[j], versions[j]
+                return True
+            merged = attempt(pool[i], pool[j])
+            if merged is None:
+                failed.add((versions[i], versions[j]))
+                continue
+            pool[i], versions[i] = merged, next(fresh)
+            del pool[j], versions[j]
+            return True
+    return False
+
+
 def merge_models(
     models: Models,
     database: Path,
@@ -219,32 +242,18 @@ def merge_models(
         return models
     pool = [models[k] for k in sorted(models, key=lambda k: (-models[k].num_reg_images(), k))]
     versions = list(range(len(pool)))  # a new number whenever a model changes
+    fresh = itertools.count(len(pool))
     failed: set[tuple[int, int]] = set()
     pairs = read_inlier_pairs(database)
-    attempt, changed = 0, True
-    while changed and len(pool) > 1:
-        changed = False
-        for i in range(len(pool)):
-            for j in range(i + 1, len(pool)):
-                if (versions[i], versions[j]) in failed:
-                    continue
-                if _registered(pool[j]) <= _registered(pool[i]):  # nothing of its own: dropped
-                    merged: pycolmap.Reconstruction | None = pool[i]
-                else:
-                    attempt += 1
-                    merged = _merge_one(pool[i], pool[j], pairs, database, image_dir, work / f"merge-{attempt}",
-                                        options, ba_options, min_inliers, max_relative_error, seed)
-                if merged is None:
-                    failed.add((versions[i], versions[j]))
-                    continue
-                pool[i], versions[i] = merged, max(versions) + 1
-                del pool[j], versions[j]
-                changed = True
-                break
-            if changed:
-                break
+    attempts = itertools.count(1)
+
+    def attempt(target: pycolmap.Reconstruction, other: pycolmap.Reconstruction) -> pycolmap.Reconstruction | None:
+        return _merge_one(target, other, pairs, database, image_dir, work / f"merge-{next(attempts)}",
+                          options, ba_options, min_inliers, max_relative_error, seed)
+
+    while len(pool) > 1 and _merge_next(pool, versions, failed, fresh, attempt):
         order = sorted(range(len(pool)), key=lambda k: -pool[k].num_reg_images())  # keep largest first
-        pool, versions = [pool[k] for k in order], [versions[k] for k in order]
+        pool[:], versions[:] = [pool[k] for k in order], [versions[k] for k in order]
     if len(pool) < len(models):
         logger.info("merge: %d model(s) -> %d (%s images)", len(models), len(pool),
                     ", ".join(str(m.num_reg_images()) for m in pool))

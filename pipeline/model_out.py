@@ -28,10 +28,10 @@ from pathlib import Path
 import pycolmap
 
 from pipeline.atomic import write_text_atomic
-from pipeline.mapping import load_models
+from pipeline.mapping import largest_first, load_models
 from pipeline.paths import UnsafePathError, inside, is_within, remove_tree
 from pipeline.viewer_html import write_viewer
-from pipeline.visualize import plot_model_3d
+from pipeline.visualize import model_geometry, plot_model_3d
 
 logger = logging.getLogger(__name__)
 
@@ -79,9 +79,8 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
                 protect: list[Path] = ()) -> list[ModelStats]:
     """Write the models of ``sparse`` (a scene's ``WORK/.../sparse``) into ``out`` as the module docstring
     says; ``images``: how many the scene has; returns the statistics of each model, largest first."""
-    models = load_models(sparse)
-    order = sorted(models, key=lambda k: (-models[k].num_reg_images(), k))
-    if not order:  # what an earlier run wrote there stays: a failed rerun never leaves less
+    models = largest_first(load_models(sparse))
+    if not models:  # what an earlier run wrote there stays: a failed rerun never leaves less
         logger.warning("%s: no model was reconstructed; %s is left as it was", title, out)
         return []
     out.mkdir(parents=True, exist_ok=True)
@@ -89,8 +88,7 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
     remove_tree(staging, out, protect)
     staging.mkdir()
     stats = []
-    for index, key in enumerate(order):
-        rec = models[key]
+    for index, rec in models.items():
         rec.extract_colors_for_all_images(str(image_dir))
         folder = staging / "sparse" / str(index)
         folder.mkdir(parents=True)
@@ -99,9 +97,10 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
         stats.append(model_stats(index, rec, images))
         if index == 0:
             rec.export_PLY(str(staging / "points.ply"))
+            geometry = model_geometry(rec)  # drawn twice: computed once
             plot_model_3d(rec, staging / "view.png", title=f"{title}: {rec.num_reg_images()} cameras, "
-                                                             f"{rec.num_points3D()} points")
-            write_viewer(rec, staging / "view.html", title)
+                                                             f"{rec.num_points3D()} points", geometry=geometry)
+            write_viewer(rec, staging / "view.html", title, geometry=geometry)
     (staging / "summary.json").write_text(json.dumps({"scene": title, "models": [asdict(s) for s in stats]}, indent=1))
     (staging / "summary.txt").write_text("\n".join([title, *(s.line() for s in stats)]) + "\n")
     for name in WRITTEN:  # each file replaced whole; an old model's extra files go with it

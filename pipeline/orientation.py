@@ -24,13 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.disjoint_sets import DisjointSets
-from pipeline.geometry import estimate_fundamental
-from pipeline.images import read_image
 from pipeline.io.pairs_file import Pair
+from pipeline.lowres_sift import LowResSift
 
 logger = logging.getLogger(__name__)
-
-SEED = 0
 
 
 def relative_turns(angles0: np.ndarray, angles1: np.ndarray) -> tuple[int, float]:
@@ -80,25 +77,13 @@ def solve_turns(names: list[str], relations: dict[Pair, tuple[int, float, int]],
 
 def detect(image_dir: Path, names: list[str], pairs: list[Pair], conf: dict) -> dict[str, int]:
     """Degrees (0, 90, 180, 270) each image is turned by (``conf``: the ``orientation`` section)."""
-    from pipeline.matchers.sift import SiftMatcher
-
-    sift = SiftMatcher(max_size=int(conf["max_size"]), max_keypoints=int(conf["max_keypoints"]), device="cpu")
-    features, scales = {}, {}
-    for name in sorted(names):
-        image = read_image(Path(image_dir) / name)
-        features[name] = sift.extract(image)
-        scales[name] = max(1.0, max(image.shape[:2]) / float(conf["max_size"]))
+    look = LowResSift(image_dir, names, conf["max_size"], conf["max_keypoints"], device="cpu")
     relations: dict[Pair, tuple[int, float, int]] = {}
-    for a, b in pairs:
-        if a not in features or b not in features:
-            continue
-        m = sift.match_features(features[a], features[b], with_indices=True)
-        threshold = float(conf["threshold_px"]) * max(scales[a], scales[b])
-        F, mask = estimate_fundamental(m["keypoints0"], m["keypoints1"], threshold, 0.999, 2000, SEED)
+    for (a, b), m, F, mask in look.verified(pairs, conf["threshold_px"], 2000, with_indices=True):
         if F is None or mask.sum() < 8:
             continue
         i0, i1 = m["indices0"][mask], m["indices1"][mask]
-        k, agreement = relative_turns(features[a].angles[i0], features[b].angles[i1])
+        k, agreement = relative_turns(look.features[a].angles[i0], look.features[b].angles[i1])
         relations[(a, b)] = (k, agreement, int(mask.sum()))
-    turns = solve_turns(sorted(features), relations, int(conf["min_inliers"]), float(conf["min_agreement"]))
+    turns = solve_turns(sorted(look.features), relations, int(conf["min_inliers"]), float(conf["min_agreement"]))
     return {n: 90 * k for n, k in turns.items()}

@@ -25,7 +25,6 @@ from pipeline.failures import (
 from pipeline.layout import LayoutError
 from pipeline.locks import RunLockedError, run_lock
 from pipeline.matchers.provider import WeightsError
-from pipeline.model_out import check_model_out, model_units, write_models
 from pipeline.paths import UnsafePathError
 from pipeline.runner import plan_run, run
 from pipeline.summary import STAGES
@@ -99,22 +98,13 @@ def cli(argv: list[str]) -> int:
         with run_lock(args.work):  # run() takes the submission's lock once --out is checked
             given = args.photos if args.photos is not None else args.data
             data = given if given is not None else default_data(args.work)
-            if args.model_out is not None:
-                check_model_out(args.model_out, data, args.work)
             budget = None
             if args.budget_hours is not None:
                 plan = plan_run(data, args.work, args.split, args.scenes)
                 budget = TimeBudget(args.budget_hours * 3600 - (time.monotonic() - started),
                                     {u.key: len(u.names) for u in plan.units})
             summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
-                          fresh=args.fresh, budget=budget)
-            models = {}
-            if args.model_out is not None and args.stop_after is not None:
-                logger.warning("--model-out %s: nothing written, the run stopped after %s", args.model_out, args.stop_after)
-            elif args.model_out is not None:
-                plan = plan_run(data, args.work, args.split, args.scenes, out)
-                units = model_units(summary.units, {u.key: u.image_dir for u in plan.units})
-                models = write_models(units, args.model_out, plan.guarded)
+                          fresh=args.fresh, budget=budget, model_out=args.model_out)
     except (ConfigError, LayoutError, WeightsError, UnsafePathError) as exc:
         logger.error("%s", exc)
         return EXIT_INPUT
@@ -135,6 +125,7 @@ def cli(argv: list[str]) -> int:
         logger.error("%s; stopped (finished scenes are in %s, cached stages in %s)", message, out, args.work)
         return EXIT_IO
     print(summary.report())
+    models = summary.models
     for key, stats in models.items():
         print("\n".join([f"{key}: models in {args.model_out if len(models) == 1 else args.model_out / key}",
                           *(f"  {s.line()}" for s in stats)] if stats else [f"{key}: no model"]))

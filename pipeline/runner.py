@@ -43,6 +43,7 @@ from pipeline.layout import detect_layout, imc2025_split
 from pipeline.locks import run_lock
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.metrics.imc2025 import OUTLIERS
+from pipeline.model_out import check_model_out, model_units, write_models
 from pipeline.paths import check_removable, check_roots, inside, protected, remove_tree
 from pipeline.reconstruct import reconstruct_scene, scene_work_dir, start_run
 from pipeline.submission import read_previous_submission, write_submission
@@ -156,13 +157,14 @@ def plan_run(data: str | Path, work: str | Path, split: str | None = None, only:
 
 def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "work", scenes: list[str] | None = None,
         split: str | None = None, stop_after: str | None = None, fresh: bool = False,
-        budget: TimeBudget | None = None) -> RunSummary:
+        budget: TimeBudget | None = None, model_out: str | Path | None = None) -> RunSummary:
     """Reconstruct every unit of ``data`` (see the module docstring) and write the submission ``out``.
 
     ``scenes``: only these scenes (``dataset/scene`` or ``scene``; IMC2025: datasets); ``split``: train or
     test; ``stop_after``: a stage every unit stops after (rerun to resume); ``fresh``: each unit's cached
     stages are cleared before it is redone (its rows are replaced only once it is); ``budget``: the time
-    budget that gives each unit its config and deadline (:class:`pipeline.budget.TimeBudget`).
+    budget that gives each unit its config and deadline (:class:`pipeline.budget.TimeBudget`); ``model_out``:
+    where each scene's models are written at the end (:mod:`pipeline.model_out`; not with ``stop_after``).
     """
     t0 = time.perf_counter()
     work, out, data = Path(work), Path(out), Path(data)
@@ -171,6 +173,8 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
         plan = plan_run(data, work, split, scenes, out)
         logger.info("found %s", plan.describe)
         check_roots(data, work, out, IMAGE_EXTENSIONS)
+        if model_out is not None:
+            check_model_out(Path(model_out), data, work)
         for unit in plan.units:  # every folder a unit writes or deletes, checked before any work
             if fresh:
                 check_removable(unit.folder, work, plan.guarded)
@@ -190,6 +194,11 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
         labels = find_labels(data, plan.kind)
         if labels is not None and stop_after is None:
             summary.scores = score(labels, out, [u.key for u in plan.units], by_dataset=plan.kind == "imc2025")
+        if model_out is not None and stop_after is not None:
+            logger.warning("--model-out %s: nothing written, the run stopped after %s", model_out, stop_after)
+        elif model_out is not None:
+            units = model_units(results, {u.key: u.image_dir for u in plan.units})
+            summary.models = write_models(units, Path(model_out), plan.guarded)
         write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 

@@ -89,15 +89,11 @@ class RunSummary:
     split: str | None = None
     budget: list = field(default_factory=list)  # pipeline.budget.Decision per unit, when a budget was given
     scores: dict | None = None  # metric -> the result of pipeline.evaluate.evaluate, where labels were found
+    models: dict = field(default_factory=dict)  # with --model-out: scene key -> pipeline.model_out.ModelStats per model
 
     @property
     def scenes(self) -> list:
         """The units' results (scenes; IMC2025: datasets)."""
-        return self.units
-
-    @property
-    def datasets(self) -> list:
-        """The units' results (the name the IMC2025 layout gives them)."""
         return self.units
 
     def degraded(self) -> list[str]:

@@ -72,9 +72,11 @@ draw();
 """
 
 
-def viewer_data(rec: pycolmap.Reconstruction, max_points: int = 30000) -> dict[str, list]:
-    """The geometry the page embeds (rounded to 4 significant digits of the scene's size, colours to 1/255)."""
-    g = model_geometry(rec, max_points=max_points)
+def viewer_data(rec: pycolmap.Reconstruction, max_points: int = 30000,
+                geometry: dict[str, np.ndarray] | None = None) -> dict[str, list]:
+    """The geometry the page embeds (``geometry``: :func:`~pipeline.visualize.model_geometry` of ``rec`` when the
+    caller has it already), rounded to 1e-4 of the scene's size, colours to 3 decimals."""
+    g = geometry if geometry is not None else model_geometry(rec, max_points=max_points)
     span = np.concatenate([g["points"], g["centres"]]) if len(g["centres"]) else g["points"]
     step = 1e-4 * (float(np.ptp(span, axis=0).max()) if len(span) > 1 else 1.0) or 1e-4
     decimals = max(0, int(-np.floor(np.log10(step))))
@@ -86,9 +88,10 @@ def viewer_data(rec: pycolmap.Reconstruction, max_points: int = 30000) -> dict[s
             "centres": rounded(g["centres"]), "corners": rounded(g["corners"]), "names": g["names"].tolist()}
 
 
-def write_viewer(rec: pycolmap.Reconstruction, path: str | Path, title: str) -> Path:
+def write_viewer(rec: pycolmap.Reconstruction, path: str | Path, title: str,
+                 geometry: dict[str, np.ndarray] | None = None) -> Path:
     """Write the page for ``rec`` to ``path`` (atomically) and return the path."""
-    data = viewer_data(rec)
+    data = viewer_data(rec, geometry=geometry)
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")  # the JSON cannot close its script tag
     page = _PAGE.format(title=html.escape(title), cameras=len(data["centres"]), points=len(data["points"]), data=text)
     write_text_atomic(Path(path), page)

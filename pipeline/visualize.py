@@ -243,12 +243,13 @@ def model_geometry(rec: pycolmap.Reconstruction, max_points: int = 30000, seed: 
 
 
 def plot_model_3d(rec: pycolmap.Reconstruction, path_or_ax: str | Path | Axes, title: str | None = None,
-                  elev: float = 30.0, azim: float = -60.0) -> Path | None:
+                  elev: float = 30.0, azim: float = -60.0, geometry: dict[str, np.ndarray] | None = None) -> Path | None:
     """A 3D picture of a model: its points in their colours and every camera as a small frustum, z up.
 
-    ``path_or_ax``: a PNG path (saved, path returned) or a 3D Axes (``projection="3d"``) to draw into."""
+    ``path_or_ax``: a PNG path (saved, path returned) or a 3D Axes (``projection="3d"``) to draw into;
+    ``geometry``: :func:`model_geometry` of ``rec`` when the caller has it already."""
     plt = pyplot()
-    g = model_geometry(rec)
+    g = geometry if geometry is not None else model_geometry(rec)
     fig = None
     if isinstance(path_or_ax, (str, Path)):
         fig = plt.figure(figsize=(8, 7))

@@ -42,6 +42,7 @@ class HlocMatcher:
         self.features, self.matches = Path(str(self.conf["features"])), Path(str(self.conf["matches"]))
         self._digests = {key: file_sha1(getattr(self, key)) for key in ("features", "matches")}
         self._keypoints: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._read: set[str] = set()  # the names looked up in features.h5
 
     def signature(self) -> dict:
         """The two files' contents (the cache key of the matches file)."""
@@ -54,9 +55,10 @@ class HlocMatcher:
     def match_names(self, a: str, b: str) -> dict[str, np.ndarray]:
         """The stored matches of images ``a`` and ``b`` (none when the pair is not in the file), keypoints in
         the images' pixels, confidence the stored matching scores."""
-        for name in (a, b):
-            if name not in self._keypoints:
-                self._keypoints.update(read_features(self.features, [name]))
+        unread = [name for name in (a, b) if name not in self._read]
+        if unread:  # once per image, found or not
+            self._keypoints.update(read_features(self.features, unread))
+            self._read.update(unread)
         pairs = read_pair_matches(self.matches, [(a, b)])
         if (a, b) not in pairs or a not in self._keypoints or b not in self._keypoints:
             return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),

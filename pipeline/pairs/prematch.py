@@ -10,31 +10,17 @@ import itertools
 import logging
 from pathlib import Path
 
-from pipeline.geometry import estimate_fundamental
-from pipeline.images import read_image
 from pipeline.io.pairs_file import Pair
-from pipeline.matchers.sift import SiftMatcher
+from pipeline.lowres_sift import LowResSift
 
 logger = logging.getLogger(__name__)
 
-SEED = 0
-
-
 def prematch_inliers(image_dir: Path, names: list[str], conf: dict) -> dict[Pair, int]:
     """Verified inlier count of every pair of ``names``; ``conf``: ``pairs.prematch``."""
-    sift = SiftMatcher(max_size=int(conf["max_size"]), max_keypoints=int(conf["max_keypoints"]))
-    features, scales = {}, {}
-    for name in sorted(names):
-        image = read_image(Path(image_dir) / name)
-        features[name] = sift.extract(image)
-        scales[name] = max(1.0, max(image.shape[:2]) / float(conf["max_size"]))
-    inliers = {}
-    for a, b in itertools.combinations(sorted(names), 2):
-        m = sift.match_features(features[a], features[b])
-        threshold = float(conf["threshold_px"]) * max(scales[a], scales[b])
-        F, mask = estimate_fundamental(m["keypoints0"], m["keypoints1"], threshold, 0.999, int(conf["max_iters"]), SEED)
-        inliers[(a, b)] = int(mask.sum()) if F is not None else 0
-    return inliers
+    look = LowResSift(image_dir, names, conf["max_size"], conf["max_keypoints"])
+    return {p: int(mask.sum()) if F is not None else 0
+            for p, _, F, mask in look.verified(itertools.combinations(sorted(names), 2), conf["threshold_px"],
+                                              conf["max_iters"])}
 
 
 def prematch_pairs(image_dir: Path, names: list[str], conf: dict) -> list[Pair]:

@@ -18,7 +18,6 @@ MARK_MAX = 10  # largest mark radius in texels
 # (flutes and rings at a fixed period) over plaster: every copy looks alike.
 TEXTURE_STYLES: dict[str, tuple[float, int, float, int]] = {"normal": (1.0, 1, 1.0, 8), "low": (0.08, 40, 0.15, 2),
                                                             "plaster": (0.13, 25, 0.25, 3), "repetitive": (0.13, 25, 0.25, 3)}
-LOOKS = ("daylight", "turntable")  # how a scene is lit and what lies behind it (see ``render_views``)
 REPEAT_TEXELS = 12  # period of the repetitive pattern
 CAMERA_LIGHT = np.array([0.25, -0.55, -0.8]) / np.linalg.norm([0.25, -0.55, -0.8])  # turntable lamp, camera frame
 SHININESS = 10.0
