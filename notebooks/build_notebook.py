@@ -66,7 +66,7 @@ OVERRIDES = os.environ.get("PIPELINE_OVERRIDES", "").split()  # extra section.ke
 WORK = Path(os.environ.get("PIPELINE_WORK", "/tmp/pipeline-work"))  # stage caches (not kept as output)
 OUT = Path(os.environ.get("PIPELINE_OUT", "/kaggle/working/submission.csv"))
 PICTURES = Path(os.environ.get("PIPELINE_PICTURES", str(OUT.parent / "pictures")))
-BUDGET_HOURS = float(os.environ.get("PIPELINE_BUDGET_HOURS", "8.5"))  # Kaggle's limit is 9 h: keep a margin
+BUDGET_HOURS = os.environ.get("PIPELINE_BUDGET_HOURS", "8.5")  # Kaggle's limit is 9 h: keep a margin (checked below)
 
 print(f"data: {DATA or 'NOT FOUND'}\\nconfig: {CONFIG}\\nwork: {WORK}\\nout: {OUT}\\nbudget: {BUDGET_HOURS} h")
 print(f"wheels: {WHEELS} ({'found' if WHEELS.is_dir() else 'absent'})")
@@ -104,15 +104,17 @@ SETUP = '''\
 import pycolmap
 from IPython.display import Image, Markdown, display
 
-from pipeline.budget import TimeBudget
+from pipeline.budget import TimeBudget, budget_seconds
 from pipeline.cli import setup_logging
 from pipeline.config import load_config
 from pipeline.imc2025.picture import draw_dataset_graph
 from pipeline.mapping import load_models
+from pipeline.matchers.provider import MatcherProvider
 from pipeline.runner import plan_run, run
-from pipeline.visualize import draw_scene_pair, plot_cameras, plot_model_3d
+from pipeline.visualize import plot_cameras, plot_model_3d, preview_pair
 
 setup_logging()
+BUDGET_SECONDS = budget_seconds(BUDGET_HOURS, "PIPELINE_BUDGET_HOURS")  # nan, inf, 0 or text: one clear error here
 if not DATA:
     raise FileNotFoundError(f"no image-matching-challenge-* folder with a sample_submission.csv under {KAGGLE_INPUT}; set PIPELINE_DATA")
 overrides = ([f"matcher.name={MATCHER}"] if MATCHER else []) + ([f"matcher.topicfm.weights={weights}"] if weights else [])
@@ -147,36 +149,34 @@ display(Markdown("\\n".join(["| scene | images | pairs |", "|---|---|---|"] + [f
 
 MATCHES_MD = """\
 ## 2. Matches of one pair
-Matching for the first scene (IMC2025: dataset) only (its matches are reused by the full run below),
-and a picture of its pair with the most matches."""
+A look at the matcher: a few pairs of the first scene (IMC2025: dataset) matched in memory, seconds
+whatever the size of the data, and a picture of the one with the most matches."""
 
 MATCHES = '''\
 demo = next((u for u in plan.units if u.image_dir.is_dir() and len(u.names) >= 2), None)
-demo_run, demo_pair = None, None
+demo_pair, matchers = None, MatcherProvider(config)
 if demo is None:
     print("no scene with two images: nothing to match")
 else:
-    demo_run = run(DATA, WORK / "demo-submission.csv", config, WORK, scenes=[demo.key], stop_after="matches")
     demo_work = demo.folder / "all" if IMC2025 else demo.folder
-    demo_pair, n_matches = draw_scene_pair(demo.image_dir, demo_work, PICTURES / "matches.png")
-    print(f"{demo.key}: matcher {demo_run.matcher}; drawn {demo_pair} ({n_matches} matches)")
+    demo_pair, n_matches = preview_pair(matchers.get(), demo.image_dir, demo_work / "pairs.txt", PICTURES / "matches.png")
+    print(f"{demo.key}: matcher {matchers.name}; drawn {demo_pair} ({n_matches} matches)")
     display(Image(filename=str(PICTURES / "matches.png")))
 '''
 
 TOPICS = '''\
-# TopicFM's covisible topics on the same pair: only when TopicFM was actually used (not after a SIFT fallback).
-if demo_run is not None and demo_run.matcher == "topicfm":
+# TopicFM's covisible topics on the same pair: only when TopicFM is used (not after a SIFT fallback).
+if demo_pair is not None and matchers.name == "topicfm":
     from pipeline.images import read_image
-    from pipeline.matchers.provider import MatcherProvider
     from pipeline.topicfm.topic_picture import save_topic_picture
 
     image0, image1 = (read_image(demo.image_dir / name) for name in demo_pair)
-    result = MatcherProvider(config).get().match(image0, image1, with_topics=True)
+    result = matchers.get().match(image0, image1, with_topics=True)
     shown = save_topic_picture(image0, image1, result, PICTURES / "topics.png")
     print(f"{demo_pair}: covisible topics {shown}")
     display(Image(filename=str(PICTURES / "topics.png")))
-elif demo_run is not None:
-    print(f"no topic picture: matcher {demo_run.matcher} ({demo_run.matcher_fallback or 'as configured'})")
+elif demo_pair is not None:
+    print(f"no topic picture: matcher {matchers.name} ({matchers.fallback or 'as configured'})")
 '''
 
 RUN_MD = """\
@@ -188,13 +188,11 @@ matching, verification and mapping stop with what they have. Decisions are logge
 scores are printed when the data has labels."""
 
 RUN = '''\
-seconds_left = BUDGET_HOURS * 3600 - (time.monotonic() - NOTEBOOK_START)
+seconds_left = BUDGET_SECONDS - (time.monotonic() - NOTEBOOK_START)
 budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units})
-if demo_run is not None:
-    budget.record(demo.key, demo_run.total_time)  # its matching was done above: count it in the measured rate
 summary = run(DATA, OUT, config, WORK, budget=budget)
 display(Markdown(summary.report()))
-print(f"{summary.total_time:.0f}s; notebook at {time.monotonic() - NOTEBOOK_START:.0f}s of {BUDGET_HOURS * 3600:.0f}s")
+print(f"{summary.total_time:.0f}s; notebook at {time.monotonic() - NOTEBOOK_START:.0f}s of {BUDGET_SECONDS:.0f}s")
 '''
 
 CAMERAS_MD = """\
@@ -251,7 +249,7 @@ malformed = [
 assert not missing, f"{len(missing)} sample_submission rows missing from {OUT}, e.g. {missing[:3]}"
 assert not malformed, f"{len(malformed)} malformed rows in {OUT}, e.g. {malformed[:3]}"
 print(f"{OUT}: all {len(expected)} rows present and well-formed")
-print(f"notebook done at {time.monotonic() - NOTEBOOK_START:.0f}s of a {BUDGET_HOURS * 3600:.0f}s budget")
+print(f"notebook done at {time.monotonic() - NOTEBOOK_START:.0f}s of a {BUDGET_SECONDS:.0f}s budget")
 '''
 
 

@@ -9,8 +9,9 @@ unit: anything with a ``key`` and its image ``names``). Before each unit it
 * gives the scene ``share = time left * work / work of the scenes not done yet``;
 * picks the first level of ``LEVELS`` whose estimated time fits the share (before any measurement,
   with no prior rate, the full config), and returns the config changed for that level;
-* when nearly out of time (less than ``reserve_seconds`` left), returns the cheapest level
-  (low-resolution SIFT, few keypoints and pairs) so the remaining scenes still get quick poses.
+* when nearly out of time (less than ``reserve_seconds`` left) with nothing measured yet, returns the
+  cheapest level (low-resolution SIFT, few keypoints and pairs) so the remaining scenes still get quick
+  poses; once a rate is measured, the estimate decides (the cheapest level when none fits).
 
 The runner writes fallback rows for every image it cannot register, so whatever the budget decides
 the submission keeps every row. One ``TimeBudget`` serves one ``run`` call (``elapsed`` restarts at
@@ -21,9 +22,12 @@ from __future__ import annotations
 
 import copy
 import logging
-from collections.abc import Mapping
+import math
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
+from pipeline.failures import InputError
 from pipeline.layout import SceneInput
 
 logger = logging.getLogger(__name__)
@@ -51,6 +55,74 @@ LEVELS: tuple[Level, ...] = (
 )
 
 MIN_SIZE = {"topicfm": 480, "sift": 480}  # longest side never goes below this
+# The share of a unit's time that matching may use when it runs out: the rest is kept for verifying and mapping
+# what was matched (at least AFTER_MATCHING_MIN_S, or half the share when it is shorter).
+MATCHING_SHARE = 0.7
+AFTER_MATCHING_MIN_S = 20.0
+MIN_MAPPING_S = 20.0  # a mapping near or past the unit's end still gets this much, once per unit (then FLOOR)
+MAPPING_FLOOR_S = 5.0  # the least one mapping is ever given: COLMAP returns the models it has by then
+
+
+class BudgetError(InputError):
+    """A time budget that is not a positive, finite number of hours; the message names where it came from."""
+
+
+def budget_seconds(hours: object, what: str = "--budget-hours") -> float:
+    """Seconds of a budget given in hours (a number or its text); BudgetError for nan, inf, zero, negatives
+    and text that is not a number."""
+    try:
+        value = float(hours)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise BudgetError(f"{what} {str(hours)[:40]!r}: not a number of hours") from None
+    if not math.isfinite(value) or value <= 0:
+        raise BudgetError(f"{what} {value}: must be a positive, finite number of hours")
+    return value * 3600.0
+
+
+@dataclass(frozen=True)
+class Deadline:
+    """The time a unit of a run (a scene or an IMC2025 dataset) is given, as values of ``clock`` (seconds;
+    ``time.monotonic``), and how its stages share it when it runs out: matching stops first
+    (:attr:`matching_end`), so that what it matched is verified (until :attr:`end`) and mapped
+    (:meth:`mapping_seconds`)."""
+
+    start: float
+    end: float
+    clock: Callable[[], float] = field(default=time.monotonic, compare=False, repr=False)
+
+    @classmethod
+    def after(cls, seconds: float, clock: Callable[[], float] = time.monotonic) -> Deadline:
+        """The deadline ``seconds`` from now."""
+        now = clock()
+        return cls(now, now + max(0.0, float(seconds)), clock)
+
+    def left(self) -> float:
+        """Seconds to the end (negative past it)."""
+        return self.end - self.clock()
+
+    def past(self) -> bool:
+        """Whether the end has passed."""
+        return self.clock() >= self.end
+
+    @property
+    def matching_end(self) -> float:
+        """When matching (and the orientation look before it) stops taking new pairs."""
+        length = self.end - self.start
+        reserve = max(min(AFTER_MATCHING_MIN_S, 0.5 * length), (1.0 - MATCHING_SHARE) * length)
+        return self.end - reserve
+
+    def matching_past(self) -> bool:
+        """Whether matching (and the orientation look) should stop taking new pairs."""
+        return self.clock() >= self.matching_end
+
+    def mapping_seconds(self) -> float:
+        """The soft limit of one mapping started now: the time left, but near or past the end MIN_MAPPING_S
+        counted from the end (shared by every mapping after it), and never below MAPPING_FLOOR_S."""
+        left = self.left()
+        if left >= MIN_MAPPING_S:
+            return left
+        return max(MAPPING_FLOOR_S, min(MIN_MAPPING_S, left + MIN_MAPPING_S))
+
 MIN_KEYPOINTS = 512
 MIN_TOP_K = 3
 
@@ -123,11 +195,13 @@ class TimeBudget:
     ``images_per_scene`` maps ``dataset/scene`` keys to image counts (scenes ``plan`` meets that are
     not listed are added with their own count). ``seconds_per_unit`` is an optional prior rate (seconds
     per pair-or-image at the full config) used until a scene has been measured; ``reserve_seconds``
-    is the time left below which every scene gets the cheapest level.
+    is the time left below which every scene gets the cheapest level. ``clock`` (seconds, default
+    ``time.monotonic``) is what the units' deadlines are measured with.
     """
 
     def __init__(self, total_seconds: float, images_per_scene: Mapping[str, int], seconds_per_unit: float | None = None,
-                 reserve_seconds: float = 120.0, levels: tuple[Level, ...] = LEVELS) -> None:
+                 reserve_seconds: float = 120.0, levels: tuple[Level, ...] = LEVELS,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if total_seconds <= 0:
             logger.warning("time budget of %.0fs: every scene gets the cheapest config", total_seconds)
         self.total_seconds = float(total_seconds)
@@ -135,6 +209,7 @@ class TimeBudget:
         self.prior_rate = seconds_per_unit
         self.reserve_seconds = float(reserve_seconds)
         self.levels = levels
+        self.clock = clock
         self.decisions: list[Decision] = []
         self._done: set[str] = set()
         self._seconds: dict[str, float] = {}  # per scene: time measured (in this run and recorded earlier)
@@ -177,7 +252,7 @@ class TimeBudget:
         rate = self.rate
         estimate = rate * work if rate is not None else None
 
-        if left <= self.reserve_seconds:
+        if estimate is None and left <= self.reserve_seconds:
             level, why = self.levels[-1], f"nearly out of time ({left:.0f}s left, reserve {self.reserve_seconds:.0f}s)"
         elif estimate is None:
             level, why = self.levels[0], "no measurement yet"
@@ -192,6 +267,10 @@ class TimeBudget:
         log("time budget: %s; %s", decision.describe(), why)
         self._current = (scene.key, elapsed, work * level.cost)
         return scene_config
+
+    def deadline(self) -> Deadline:
+        """The deadline of the unit ``plan`` was last called for: its share from now."""
+        return Deadline.after(self.decisions[-1].share, self.clock)
 
     def table(self) -> str:
         """The decisions so far as a Markdown table."""

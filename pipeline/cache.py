@@ -15,11 +15,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
+import stat
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from pipeline.atomic import remove_stale_temporaries, write_text_atomic
+from pipeline.io.limits import MAX_TABLE_BYTES, read_text
 from pipeline.paths import remove_tree
 
 logger = logging.getLogger(__name__)
@@ -46,11 +49,36 @@ def sidecar(output: str | Path) -> Path:
     return output.with_name(output.name + ".done.json")
 
 
+class PlantedFileError(OSError):
+    """A stage output that is a symbolic link, a device or a FIFO: never this project's, never read."""
+
+
+def _regular(path: Path) -> Path:
+    """``path`` when it is a regular file and no link; PlantedFileError otherwise."""
+    st = os.lstat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise PlantedFileError(f"{path}: {'a symbolic link' if stat.S_ISLNK(st.st_mode) else 'not a regular file'}")
+    return path
+
+
 def fingerprint(output: str | Path) -> dict[str, list]:
-    """Size and SHA-1 of a file (key ``""``), or of every file under a folder (keys: relative paths)."""
+    """Size and SHA-1 of a file (key ``""``), or of every file under a folder (keys: relative paths).
+    PlantedFileError for a link, a device or a FIFO among them (what a stage writes is none of these)."""
     output = Path(output)
-    files = [output] if output.is_file() else sorted(p for p in output.rglob("*") if p.is_file())
-    return {("" if p == output else p.relative_to(output).as_posix()): [p.stat().st_size, file_sha1(p)] for p in files}
+    if output.is_symlink():
+        raise PlantedFileError(f"{output}: a symbolic link")
+    files = [output] if not output.is_dir() else sorted(p for p in output.rglob("*") if not p.is_dir() or p.is_symlink())
+    return {("" if p == output else p.relative_to(output).as_posix()): [_regular(p).stat().st_size, file_sha1(p)]
+            for p in files}
+
+
+def read_json(path: Path) -> object:
+    """A JSON file the stages wrote in the work folder (a sidecar, ``stages.json``), or None for a missing,
+    planted (a link, a FIFO) or unreadable one."""
+    try:
+        return json.loads(read_text(_regular(path), MAX_TABLE_BYTES, "stage sidecar"))
+    except (OSError, ValueError):
+        return None
 
 
 def is_done(output: str | Path, key: str) -> bool:
@@ -58,12 +86,9 @@ def is_done(output: str | Path, key: str) -> bool:
     then (a sidecar without a fingerprint, from an older run, is trusted)."""
     output = Path(output)
     meta = sidecar(output)
-    if not output.exists() or not meta.exists():
+    if not os.path.lexists(output) or not meta.exists():
         return False
-    try:
-        info = json.loads(meta.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
+    info = read_json(meta)
     if not isinstance(info, dict) or info.get("key") != key:
         return False
     recorded = info.get("fingerprint")
@@ -71,6 +96,9 @@ def is_done(output: str | Path, key: str) -> bool:
         return True
     try:
         now = fingerprint(output)
+    except PlantedFileError as exc:
+        logger.warning("%s: recomputing it", exc)
+        return False
     except OSError:
         now = None
     if now != recorded:
@@ -84,10 +112,8 @@ def is_done(output: str | Path, key: str) -> bool:
 
 def done_info(output: str | Path) -> dict:
     """What the stage recorded in its sidecar when it finished (empty when there is none)."""
-    try:
-        return json.loads(sidecar(output).read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
+    info = read_json(sidecar(output))
+    return info if isinstance(info, dict) else {}
 
 
 def mark_done(output: str | Path, key: str, **info: Any) -> None:
@@ -106,21 +132,23 @@ def invalidate(output: str | Path, remove_output: bool = True) -> None:
         remove_tree(output, output.parent)
 
 
-def run_stage(output: str | Path, key: str, compute: Callable[[], dict | None], resumable: bool = False) -> str:
-    """Reuse ``output`` when it is done for ``key`` ("cached"); else ``compute()`` it and mark it done.
+def run_stage(output: str | Path, key: str, compute: Callable[[], dict | None], resumable: bool = False
+              ) -> tuple[str, dict]:
+    """Reuse ``output`` when it is done for ``key`` ("cached"); else ``compute()`` it and mark it done
+    ("computed"). Returns the status and the stage's info (recorded in the sidecar, or just returned).
 
     ``compute`` writes ``output`` (atomically) and returns info recorded in the sidecar. The sidecar
     is removed first, so a crash mid-stage never leaves an output paired with a key; the output is
     removed too unless the stage is ``resumable`` (it then reuses its own partial work). An info with
-    ``"complete": False`` (a resumable stage that could not do everything) is not marked done, so the
-    next run tries again ("incomplete").
+    ``"complete": False`` (a stage that could not do everything: pairs that failed, or time that ran out)
+    is not marked done, so the next run tries again ("incomplete"); its output is still this run's to use.
     """
     if is_done(output, key):
-        return "cached"
+        return "cached", done_info(output)
     invalidate(output, remove_output=not resumable)  # a resumable output checks its own parts (pair by pair)
     remove_stale_temporaries(output)  # what a killed or crashed earlier attempt left beside it
     info = compute() or {}
     if info.get("complete") is False:
-        return "incomplete"
+        return "incomplete", info
     mark_done(output, key, **info)
-    return "computed"
+    return "computed", info

@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
+from collections.abc import Callable
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("pipeline.reconstruct_cli", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
@@ -37,6 +39,54 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def run_command(command: Callable[[list[str]], int | None], argv: list[str]) -> int:
+    """Run one command's ``cli(argv)`` so that whatever goes wrong is one line and an exit code
+    (:mod:`pipeline.failures`): bad input 2, an I/O error 1, a busy folder 75, Ctrl-C 130, SIGTERM 143, and
+    anything else (a bug) 70, its traceback shown with ``PIPELINE_DEBUG=1``."""
+    from pipeline.failures import (  # after logging is set up: these import nothing heavy
+        EXIT_INPUT,
+        EXIT_INTERNAL,
+        EXIT_INTERRUPTED,
+        EXIT_IO,
+        EXIT_LOCKED,
+        EXIT_TERMINATED,
+        InputError,
+        Interrupted,
+        Terminated,
+        fatal_io_error,
+    )
+    from pipeline.locks import RunLockedError
+
+    log = logging.getLogger("pipeline")
+    try:
+        return int(command(argv) or 0)
+    except InputError as exc:
+        log.error("%s", exc)
+        return EXIT_INPUT
+    except RunLockedError as exc:
+        log.error("%s", exc)
+        return EXIT_LOCKED
+    except Interrupted as exc:
+        log.error("%s", exc)
+        return exc.exit_code
+    except KeyboardInterrupt as exc:
+        log.error("%s; rerun the same command to resume", "terminated (SIGTERM)" if isinstance(exc, Terminated)
+                  else "interrupted")
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+    except OSError as exc:
+        where = f"{exc.filename}: " if exc.filename else ""
+        log.error("%s", fatal_io_error(exc) or f"{where}{exc.strerror or exc}")
+        return EXIT_IO
+    except MemoryError:
+        log.error("out of memory")
+        return EXIT_IO
+    except Exception as exc:  # a bug: still one line, unless asked for the traceback
+        if os.environ.get("PIPELINE_DEBUG"):
+            raise
+        log.error("internal error: %s: %s (set PIPELINE_DEBUG=1 to see where)", type(exc).__name__, str(exc)[:500])
+        return EXIT_INTERNAL
+
+
 def main(argv: list[str] | None = None) -> int:
     """Dispatch to the command module named by the first argument."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -49,4 +99,4 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     setup_logging()
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.cli(rest) or 0)
+    return run_command(module.cli, rest)

@@ -19,6 +19,8 @@ from typing import Any
 import yaml
 
 from pipeline.atomic import write_text_atomic
+from pipeline.failures import InputError
+from pipeline.io.limits import MAX_CONFIG_BYTES, read_text, shorten
 
 _CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # From a checkout, configs/; from an installed wheel, the copy packaged as pipeline/configs/.
@@ -37,7 +39,7 @@ CAMERA_MODES = ("auto", "per_size", "per_image")
 PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics", "file")
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A config file or override that cannot be used; the message names the file or key."""
 
 
@@ -223,15 +225,38 @@ def deep_merge(base: dict, override: dict) -> dict:
     return out
 
 
+MAX_CONFIG_NODES = 100_000  # values, keys and sections of one config file (the default has a few hundred)
+
+
+def _count_nodes(tree: Any, path: Path) -> None:
+    """ConfigError when ``tree`` holds more than MAX_CONFIG_NODES nodes (YAML aliases can make a few lines
+    stand for billions of them)."""
+    stack, seen = [tree], 0
+    while stack:
+        node = stack.pop()
+        seen += 1
+        if seen > MAX_CONFIG_NODES:
+            raise ConfigError(f"{path}: more than {MAX_CONFIG_NODES} values: not a config file")
+        if isinstance(node, dict):
+            stack.extend(node.values())
+        elif isinstance(node, list):
+            stack.extend(node)
+
+
 def _read_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        data = yaml.safe_load(read_text(path, MAX_CONFIG_BYTES, "config file")) or {}
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file does not exist") from None
+    except InputError as exc:
+        raise ConfigError(str(exc)) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config file: {exc}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        raise ConfigError(f"{path}: not valid YAML: {shorten(exc, 400)}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to be a config file") from None
+    _count_nodes(data, path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: a config file must hold a mapping of sections, got {type(data).__name__}")
     return data
@@ -271,11 +296,11 @@ def load_config_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
 def parse_override(text: str) -> tuple[list[str], Any]:
     """Parse ``section.key=value`` (value read as YAML) into a key path and a value."""
     if "=" not in text:
-        raise ConfigError(f"override {text!r} must look like section.key=value")
+        raise ConfigError(f"override {shorten(repr(text))} must look like section.key=value")
     key, raw = text.split("=", 1)
     parts = [p for p in key.strip().split(".") if p]
     if not parts:
-        raise ConfigError(f"override {text!r} has an empty key")
+        raise ConfigError(f"override {shorten(repr(text))} has an empty key")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
@@ -292,13 +317,13 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
         for i, part in enumerate(parts):
             if not isinstance(node, dict) or part not in node:
                 if ".".join(parts) in RETIRED:
-                    raise ConfigError(f"override {text!r}: {'.'.join(parts)} no longer exists: {RETIRED['.'.join(parts)]}")
+                    raise ConfigError(f"override {shorten(repr(text))}: {'.'.join(parts)} no longer exists: {RETIRED['.'.join(parts)]}")
                 where = ".".join(parts[:i]) or "<top level>"
                 known = ", ".join(sorted(node)) if isinstance(node, dict) else "(not a section)"
-                raise ConfigError(f"override {text!r}: no key {part!r} in {where}; known keys: {known}")
+                raise ConfigError(f"override {shorten(repr(text))}: no key {shorten(repr(part))} in {where}; known keys: {known}")
             if i == len(parts) - 1:
                 if isinstance(node[part], dict) and not isinstance(value, dict):
-                    raise ConfigError(f"override {text!r}: {'.'.join(parts)} is a section of keys "
+                    raise ConfigError(f"override {shorten(repr(text))}: {'.'.join(parts)} is a section of keys "
                                       f"({', '.join(sorted(node[part]))}), not a value")
                 node[part] = value
             else:
@@ -368,7 +393,7 @@ def check_value(key: str, value: Any, spec: Spec) -> Any:
     if ok and value is not None and spec.kind in (int, float):
         ok = (spec.low is None or value >= spec.low) and (spec.high is None or value <= spec.high)
     if not ok:
-        raise ConfigError(f"{key}={value!r}: must be {_describe(spec)}")
+        raise ConfigError(f"{key}={shorten(repr(value))}: must be {_describe(spec)}")
     return value
 
 

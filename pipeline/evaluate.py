@@ -27,6 +27,7 @@ from pipeline.metrics.tables import (
     read_poses,
     read_thresholds,
 )
+from pipeline.paths import UnsafePathError, check_output
 
 LOG = logging.getLogger(__name__)
 METRICS = ("imc2023", "imc2024", "imc2025")
@@ -317,7 +318,11 @@ def cli(argv: list[str]) -> int:
     print(format_table(result))
     if args.json:
         try:
+            check_output(args.json, "--json", reads=[args.labels, args.thresholds, args.submission])
             write_text_atomic(args.json, json.dumps(result, indent=2) + "\n")
+        except UnsafePathError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         except OSError as exc:
             print(f"error: {args.json}: cannot write the JSON scores ({exc.strerror or exc})", file=sys.stderr)
             return 2

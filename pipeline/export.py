@@ -17,17 +17,19 @@ import logging
 from pathlib import Path
 
 from pipeline.atomic import write_text_atomic
+from pipeline.failures import InputError
 from pipeline.images import read_survey
-from pipeline.io.h5 import UnreadableFileError
 from pipeline.io.hloc_h5 import write_features, write_matches
 from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches, read_scores
+from pipeline.io.limits import shorten
 from pipeline.io.pairs_file import read_pairs
 from pipeline.io.verified_h5 import read_verified
+from pipeline.paths import check_output
 
 logger = logging.getLogger(__name__)
 
 
-class ExportError(ValueError):
+class ExportError(InputError):
     """A scene work folder that cannot be exported; the message names the missing file."""
 
 
@@ -39,8 +41,16 @@ def export_hloc(scene_work: Path, out: Path, verified: bool = False) -> dict[str
     if missing:
         raise ExportError(f"{scene_work}: no {', '.join(missing)} (run python -m pipeline reconstruct with "
                           f"--stop-after {'verification' if verified else 'keypoints'} or later first)")
-    infos = read_survey(scene_work / "images.json")
-    pairs = read_pairs(scene_work / "pairs.txt")
+    check_output(out, "--out", reads=[scene_work], folder=True)
+    infos = read_survey(scene_work / "images.json", strict=True)
+    try:
+        pairs = read_pairs(scene_work / "pairs.txt")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ExportError(f"{scene_work / 'pairs.txt'}: not a readable pairs list: {shorten(exc, 300)}") from None
+    missing = sorted({n for p in pairs for n in p} - set(infos))
+    if missing:
+        raise ExportError(f"{scene_work}: pairs.txt names {len(missing)} image(s) that images.json does not hold "
+                          f"(e.g. {shorten(repr(missing[0]))}); rerun the scene")
     keypoints = read_keypoints(scene_work / "keypoints.h5")
     scores = read_scores(scene_work / "keypoints.h5")
     matches, match_scores = read_merged_matches(scene_work / "keypoints.h5", pairs, with_scores=True)
@@ -72,9 +82,5 @@ def cli(argv: list[str]) -> int:
     p.add_argument("--out", required=True, type=Path, help="folder to write features.h5, matches.h5, pairs.txt into")
     p.add_argument("--verified", action="store_true", help="only the verified (MAGSAC) inliers of each pair")
     args = p.parse_args(argv)
-    try:
-        export_hloc(args.work, args.out, args.verified)
-    except (ExportError, UnreadableFileError) as exc:
-        logger.error("%s", exc)
-        return 2
+    export_hloc(args.work, args.out, args.verified)  # errors: one line and the exit code (pipeline.cli.run_command)
     return 0

@@ -22,6 +22,11 @@ _MESSAGES = {os.strerror(e): e for e in FATAL_ERRNOS}
 
 
 EXIT_OK, EXIT_IO, EXIT_INPUT, EXIT_DEGRADED, EXIT_LOCKED, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 3, 75, 130, 143
+EXIT_INTERNAL = 70  # a bug: an exception no rule above knows (one line; PIPELINE_DEBUG=1 shows the traceback)
+
+
+class InputError(ValueError):
+    """Bad input or arguments (a file, a CSV column, a config key, a path): the message names it; exit 2."""
 
 
 class Terminated(KeyboardInterrupt):

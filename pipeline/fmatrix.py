@@ -18,14 +18,15 @@ import numpy as np
 
 from pipeline import match_pairs
 from pipeline.atomic import write_csv_atomic
-from pipeline.config import ConfigError, load_config
-from pipeline.failures import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_LOCKED, EXIT_TERMINATED, Terminated, terminate_on_sigterm
+from pipeline.config import load_config
+from pipeline.failures import InputError, terminate_on_sigterm
 from pipeline.geometry import estimate_fundamental
 from pipeline.images import IMAGE_EXTENSIONS
+from pipeline.io.limits import MAX_TABLE_BYTES, InputTooLargeError, open_text
 from pipeline.io.matches_h5 import read_matches
-from pipeline.locks import RunLockedError, run_lock
+from pipeline.locks import run_lock
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.paths import UnsafePathError, check_name, is_within
+from pipeline.paths import UnsafePathError, check_name, check_output, is_within
 from pipeline.runtime import seed_everything
 
 logger = logging.getLogger(__name__)
@@ -33,7 +34,7 @@ logger = logging.getLogger(__name__)
 TEST_COLUMNS = ("sample_id", "batch_id", "image_1_id", "image_2_id")
 
 
-class FmatrixInputError(ValueError):
+class FmatrixInputError(InputError):
     """test.csv or its images cannot be used; the message names the file."""
 
 
@@ -42,7 +43,7 @@ def read_test_csv(path: Path) -> list[dict[str, str]]:
     if not path.is_file():
         raise FmatrixInputError(f"{path}: test.csv not found (IMC2022 layout: DIR/test.csv, DIR/test_images/<batch>/)")
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
+        with open_text(path, MAX_TABLE_BYTES, "test.csv") as fh:
             reader = csv.DictReader(fh)
             missing = [c for c in TEST_COLUMNS if c not in (reader.fieldnames or [])]
             if missing:
@@ -58,6 +59,8 @@ def read_test_csv(path: Path) -> list[dict[str, str]]:
             return rows
     except UnsafePathError as exc:
         raise FmatrixInputError(f"{exc}; such a row would read or write outside the data and work folders") from None
+    except InputTooLargeError as exc:
+        raise FmatrixInputError(str(exc)) from None
     except UnicodeDecodeError:
         raise FmatrixInputError(f"{path}: not a UTF-8 text CSV") from None
     except csv.Error as exc:
@@ -121,19 +124,11 @@ def cli(argv: list[str]) -> int:
     args = p.parse_args(argv)
     overrides = args.overrides + ([f"matcher.name={args.matcher}"] if args.matcher else [])
     terminate_on_sigterm()
-    try:
-        config = load_config(args.config, overrides)
-        with run_lock(args.work, args.out):
-            counts = run(args.data, args.out, config, args.work)
-    except (ConfigError, FmatrixInputError) as exc:
-        logger.error("%s", exc)
-        return EXIT_INPUT
-    except RunLockedError as exc:
-        logger.error("%s", exc)
-        return EXIT_LOCKED
-    except KeyboardInterrupt as exc:
-        terminated = isinstance(exc, Terminated)
-        logger.error("%s; rerun the same command to resume", "terminated (SIGTERM)" if terminated else "interrupted")
-        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+    # Bad input, a busy folder, Ctrl-C and SIGTERM: one line and the exit code (pipeline.cli.run_command).
+    config = load_config(args.config, overrides)
+    check_output(args.out, "--out", reads=[args.data / "test.csv", args.data / "test_images"])
+    check_output(args.work, "--work", reads=[args.data / "test_images"], folder=True)
+    with run_lock(args.work, args.out):
+        counts = run(args.data, args.out, config, args.work)
     logger.info("wrote %s: %d pairs, %d with F, %d zero", args.out, counts["pairs"], counts["with_F"], counts["zero_F"])
     return 0

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,6 +17,8 @@ from PIL import Image as PILImage
 
 from pipeline.atomic import write_text_atomic
 from pipeline.cache import file_sha1
+from pipeline.failures import InputError
+from pipeline.io.limits import MAX_TABLE_BYTES, read_text
 
 logger = logging.getLogger(__name__)
 
@@ -23,12 +26,13 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".t
 # Images above this many pixels are refused before decoding (their row gets the fallback pose): more than any
 # camera sensor sold (150 MP medium format), and a bound on what one decode costs (~540 MB as RGB).
 MAX_IMAGE_PIXELS = 180_000_000
+MAX_IMAGE_BYTES = 2 << 30  # a file above this is not read at all (180 MP as 16-bit RGBA is 1.4 GB)
 # EXIF focal lengths outside this range, as a share of the longest side, are ignored: COLMAP's own bounds for
 # a plausible focal length (min_focal_length_ratio / max_focal_length_ratio).
 FOCAL_RATIO_RANGE = (0.1, 10.0)
 
 
-class ImageError(ValueError):
+class ImageError(InputError):
     """An image file that cannot be used; the message names the file and the problem."""
 
 
@@ -42,7 +46,12 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     """Read an image as uint8 RGB (HxWx3) or gray (HxW); raise ImageError naming the file if unusable."""
     path = Path(path)
     if not path.is_file():
-        raise ImageError(f"{path}: image file does not exist")
+        why = "does not exist" if not os.path.lexists(path) else "is not a regular file (a folder, a device or a FIFO)"
+        raise ImageError(f"{path}: image file {why}")
+    size = path.stat().st_size
+    if size > MAX_IMAGE_BYTES:
+        raise ImageError(f"{path}: image file of {size / 1e9:.1f} GB, above the limit of {MAX_IMAGE_BYTES / 1e9:.1f} GB; "
+                         "skipped (its row gets the fallback pose)")
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise ImageError(f"{path}: image file is empty")
@@ -242,12 +251,22 @@ def survey_images(image_dir: Path, names: list[str], known: dict[str, ImageInfo]
     return infos, problems
 
 
-def read_survey(path: Path) -> dict[str, ImageInfo]:
-    """A previous survey (``images.json``), or nothing when it is absent or unreadable."""
+class SurveyError(InputError):
+    """An ``images.json`` that cannot be read (asked for strictly); the message names it."""
+
+
+def read_survey(path: Path, strict: bool = False) -> dict[str, ImageInfo]:
+    """A previous survey (``images.json``), or nothing when it is absent or unreadable (``strict``: a
+    SurveyError naming the file instead, for commands that read a scene's files as they are)."""
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-        return {name: ImageInfo(**info) for name, info in data.items()}
-    except (OSError, ValueError, TypeError):
+        if Path(path).is_symlink():
+            raise OSError(f"{path}: a symbolic link")
+        data = json.loads(read_text(path, MAX_TABLE_BYTES, "image survey"))
+        return {str(name): ImageInfo(**info) for name, info in data.items()}
+    except (OSError, ValueError, TypeError, AttributeError, InputError) as exc:
+        if strict:
+            raise SurveyError(f"{path}: not a readable image survey ({type(exc).__name__}: "
+                              f"{str(exc)[:200]}); rerun the scene to make it again") from None
         return {}
 
 

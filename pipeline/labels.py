@@ -21,6 +21,8 @@ from pathlib import Path
 import pandas as pd
 
 from pipeline.evaluate import evaluate
+from pipeline.failures import InputError
+from pipeline.io.limits import MAX_TABLE_BYTES, check_text_file
 from pipeline.metrics.imc2024 import DEFAULT_THRESHOLDS, SCENE_THRESHOLDS
 from pipeline.metrics.tables import TableError, read_poses
 
@@ -77,6 +79,9 @@ def score(found: Labels, submission: str | Path, keys: list[str], by_dataset: bo
     ``by_dataset``: datasets) that the labels hold (missing images count as unregistered); None when they
     hold none of them, or (with a warning) when the labels do not fit the data."""
     try:
+        for table in (found.labels, found.thresholds):
+            if not isinstance(table, pd.DataFrame):
+                check_text_file(table, MAX_TABLE_BYTES, "labels file")
         labels = _only(pd.read_csv(found.labels, dtype=str, keep_default_na=False, encoding="utf-8-sig"), set(keys),
                        by_dataset)
         thresholds = found.thresholds if isinstance(found.thresholds, pd.DataFrame) else pd.read_csv(
@@ -85,6 +90,6 @@ def score(found: Labels, submission: str | Path, keys: list[str], by_dataset: bo
             return None
         thresholds = _only(thresholds, set(keys), by_dataset)
         return {m: evaluate(labels, thresholds, submission, metric=m, allow_missing=True) for m in found.metrics}
-    except (TableError, ValueError, OSError, KeyError) as exc:
+    except (TableError, InputError, ValueError, OSError, KeyError) as exc:
         logger.warning("could not score against the labels %s: %s", found.labels, exc)
         return None

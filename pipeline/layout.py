@@ -9,11 +9,15 @@ from __future__ import annotations
 
 import csv
 import logging
-from collections.abc import Callable, Sequence
+import os
+import unicodedata
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.failures import InputError
 from pipeline.images import IMAGE_EXTENSIONS, list_images
+from pipeline.io.limits import MAX_TABLE_BYTES, open_text
 from pipeline.paths import UnsafePathError, check_name
 
 logger = logging.getLogger(__name__)
@@ -21,7 +25,7 @@ logger = logging.getLogger(__name__)
 SUBMISSION_COLUMNS = ["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"]
 
 
-class LayoutError(ValueError):
+class LayoutError(InputError):
     """The input folder matches no supported layout, or its sample_submission.csv is malformed."""
 
 
@@ -108,6 +112,22 @@ def image_name(image_path: str) -> str:
     return Path(image_path).name
 
 
+def nfc(name: str) -> str:
+    """``name`` in Unicode normal form C (how names from CSVs and from folders are compared)."""
+    return name if name.isascii() else unicodedata.normalize("NFC", name)
+
+
+def spellings(names: Iterable[str]) -> dict[str, str]:
+    """NFC form -> the spelling on disk, for the names of a folder's entries: a CSV that spells an accent
+    one way (NFC, as most do) finds files stored the other way (NFD, as macOS writes them)."""
+    return {nfc(n): n for n in sorted(names, reverse=True)}
+
+
+def on_disk(name: str, found: dict[str, str], exact: set[str] | frozenset[str] = frozenset()) -> str:
+    """The disk spelling of ``name`` (itself when it is there as given, or when no entry matches it)."""
+    return name if name in exact else found.get(nfc(name), name)
+
+
 def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: Callable[[list[str]], None],
                   names: dict[str, Callable[[str], str]] | None = None) -> list[list[str]]:
     """The stripped values of ``columns`` in every row of a CSV (``what`` names the file kind in errors).
@@ -120,7 +140,7 @@ def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: C
     syntax error, or a header with no rows.
     """
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
+        with open_text(path, MAX_TABLE_BYTES, what) as fh:
             reader = csv.DictReader(fh)
             check_header(list(reader.fieldnames or []))
             rows = []
@@ -135,6 +155,8 @@ def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: C
                 rows.append(values)
     except UnsafePathError as exc:
         raise LayoutError(f"{exc}; such a row would read or write outside the data and work folders") from None
+    except InputError as exc:
+        raise LayoutError(str(exc)) from None
     except UnicodeDecodeError:
         raise LayoutError(f"{path}: malformed {what}: not a UTF-8 text CSV") from None
     except csv.Error as exc:
@@ -173,6 +195,17 @@ def read_sample_submission(path: Path) -> list[tuple[str, str, str]]:
     return rows
 
 
+def sample_submission(root: Path) -> Path | None:
+    """``root/sample_submission.csv`` when it is there (None when not); a LayoutError when it is there but is
+    not a regular file (a folder, a FIFO: never read, never waited on)."""
+    sample = root / "sample_submission.csv"
+    if sample.is_file():
+        return sample
+    if os.path.lexists(sample):
+        raise LayoutError(f"{sample}: not a regular file (a folder, a FIFO or a broken link)")
+    return None
+
+
 def _choose_split(root: Path, split: str | None, sample: Path | None) -> str:
     splits = [s for s in ("test", "train") if (root / s).is_dir()]
     if split:
@@ -193,8 +226,7 @@ def imc2025_split(root: str | Path, split: str | None = None) -> str | None:
     root = Path(root)
     if not (root / "train").is_dir() and not (root / "test").is_dir():
         return None
-    sample = root / "sample_submission.csv"
-    chosen = _choose_split(root, split, sample if sample.is_file() else None)
+    chosen = _choose_split(root, split, sample_submission(root))
     return chosen if _split_kind(root / chosen) == "imc2025" else None
 
 
@@ -207,8 +239,7 @@ def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] 
     root = Path(root)
     if not root.is_dir():
         raise LayoutError(f"{root}: input folder does not exist")
-    sample = root / "sample_submission.csv"
-    sample = sample if sample.is_file() else None
+    sample = sample_submission(root)
 
     if (root / "train").is_dir() or (root / "test").is_dir():
         split = _choose_split(root, split, sample)
@@ -261,8 +292,13 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
 
     rows: list[Row] = []
     if sample is not None:
+        folders = {(nfc(d), nfc(sc)): key for key in scenes for d, sc in [key]}
+        files: dict[tuple[str, str], tuple[dict[str, str], set[str]]] = {}
         for image_path, dataset, scene in read_sample_submission(sample):
             s = scenes.get((dataset, scene))
+            if s is None and (nfc(dataset), nfc(scene)) in folders:  # the folder spells an accent otherwise
+                found = scenes.pop(folders[(nfc(dataset), nfc(scene))])
+                s = scenes[(dataset, scene)] = SceneInput(dataset, scene, found.image_dir, problems=found.problems)
             if s is None:
                 if kind == "folder":
                     raise LayoutError(f"{sample}: row for {dataset}/{scene} but the input is one folder of images")
@@ -270,7 +306,10 @@ def _build(kind: str, root: Path, split: str | None, found: list[tuple[str, str,
                 s = SceneInput(dataset, scene, _image_dir(kind, scene_dir))
                 s.problems.append(f"{scene_dir}: scene folder named in {sample.name} does not exist")
                 scenes[(dataset, scene)] = s
-            row = Row(image_path, dataset, scene, image_name(image_path))
+            if (dataset, scene) not in files:
+                names = {p.name for p in list_images(s.image_dir)} if s.image_dir.is_dir() else set()
+                files[(dataset, scene)] = (spellings(names), names)
+            row = Row(image_path, dataset, scene, on_disk(image_name(image_path), *files[(dataset, scene)]))
             s.rows.append(row)
             rows.append(row)
     else:

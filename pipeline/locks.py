@@ -12,9 +12,12 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import stat
 import time
 from collections.abc import Iterator
 from pathlib import Path
+
+from pipeline.paths import UnsafePathError
 
 try:
     import fcntl
@@ -38,7 +41,7 @@ def _holder(fd: int) -> str:
 
 @contextlib.contextmanager
 def _locked(path: Path, what: str) -> Iterator[None]:
-    path = path.resolve()
+    path = path.parent.resolve() / path.name  # the folder resolved, the lock itself never followed
     if path in _HELD:
         fd, count = _HELD[path]
         _HELD[path] = (fd, count + 1)
@@ -49,7 +52,16 @@ def _locked(path: Path, what: str) -> Iterator[None]:
             _HELD[path] = (fd, count - 1)
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:  # never through a link: a lock planted as a symlink would write its text into the file it names
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0), 0o644)
+    except OSError as exc:
+        if os.path.islink(path) or exc.errno == errno.ELOOP:
+            raise UnsafePathError(f"{path}: the lock of {what} is a symbolic link; locks are never written through "
+                                  "a link (remove it)") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise UnsafePathError(f"{path}: the lock of {what} is not a regular file (remove it)")
     try:
         if fcntl is not None:
             try:
@@ -71,11 +83,12 @@ def _locked(path: Path, what: str) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def run_lock(work: str | os.PathLike, out: str | os.PathLike | None = None) -> Iterator[None]:
-    """Hold the work folder's lock (and the submission's, when ``out`` is given) for the block."""
+def run_lock(work: str | os.PathLike, out: str | os.PathLike | None = None, what: str = "work folder") -> Iterator[None]:
+    """Hold the lock of the folder ``work`` (``what`` names it in messages; a ``--model-out`` folder has one too)
+    and the submission's, when ``out`` is given, for the block."""
     work = Path(work)
     with contextlib.ExitStack() as stack:
-        stack.enter_context(_locked(work / ".lock", f"work folder {work}"))
+        stack.enter_context(_locked(work / ".lock", f"{what} {work}"))
         if out is not None:
             out = Path(out)
             stack.enter_context(_locked(out.parent / f".{out.name}.lock", f"submission {out}"))

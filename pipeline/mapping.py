@@ -17,6 +17,7 @@ import numpy as np
 import pycolmap
 
 from pipeline import principal_point
+from pipeline.failures import InputError
 from pipeline.isolation import run_isolated
 from pipeline.merging import Models, merge_models, with_best
 from pipeline.paths import remove_tree
@@ -240,7 +241,7 @@ def largest_first(models: Models) -> Models:
     return {i: models[k] for i, k in enumerate(order)}
 
 
-class UnreadableModelError(ValueError):
+class UnreadableModelError(InputError):
     """A model folder under ``sparse/`` that COLMAP cannot read; the message names it."""
 
 

@@ -10,20 +10,19 @@ the next run.
 from __future__ import annotations
 
 import logging
-import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from pipeline.cache import stage_key
 from pipeline.images import ImageError, read_image, upright, upright_to_stored
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
 from pipeline.matchers.base import FeatureMatcher, Matcher
+from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -77,11 +76,6 @@ def match_pair(matcher: Matcher, cache: ImageCache, a: str, b: str,
     return out
 
 
-def past(deadline: float | None) -> bool:
-    """Whether the time budget's ``deadline`` (``time.monotonic()``) has passed."""
-    return deadline is not None and time.monotonic() > deadline
-
-
 def matcher_facts(matcher: Matcher) -> dict:
     """What the stages after matching need to know of ``matcher``, recorded in the matches file."""
     shares = bool(getattr(matcher, "shares_keypoints", False))
@@ -96,10 +90,10 @@ def output_name(matcher: Matcher) -> str:
 def run(
     matcher: Matcher, image_dir: Path, pairs: list[Pair], out: Path,
     identities: dict[str, str] | None = None, cache_size: int = 64, rotations: dict[str, int] | None = None,
-    deadline: float | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> dict[str, int]:
     """Match ``pairs`` of images in ``image_dir`` into ``out``; return counts (matched, failed, resumed,
-    skipped: left for lack of time past ``deadline``, a ``time.monotonic()`` value).
+    skipped: left for lack of time, once ``stop()`` is true: the time budget's end of matching).
 
     ``identities`` (image name -> content identity) marks each pair, so a pair is reused only for
     the same image contents (include an image's rotation in its identity when ``rotations`` turn it).
@@ -112,8 +106,8 @@ def run(
     finished = False
     try:
         todo = writer.todo(pairs, identities, counts)
-        for n, (a, b) in enumerate(tqdm(todo, desc="match", unit="pair", leave=False)):
-            if past(deadline):
+        for n, (a, b) in enumerate(progress(todo, desc="match", unit="pair")):
+            if stop is not None and stop():
                 counts["skipped"] = len(todo) - n
                 logger.warning("time budget: %d of %d pairs left unmatched (the next run matches them)",
                                counts["skipped"], len(todo))

@@ -14,7 +14,11 @@ A scene that gave no model leaves its folder as an earlier run left it.
 
 Several scenes (or IMC2025 datasets, whose models are clusters) go to ``MODEL/<dataset>/<scene>/``.
 Everything is built in a hidden folder inside ``MODEL`` and moved into place only when complete; a
-rerun replaces the files it writes and nothing else.
+rerun replaces the files it writes and nothing else. ``MODEL`` is checked before any work
+(:func:`check_model_out`): a folder that holds files this project did not write (no marker,
+:func:`pipeline.paths.check_claim`) is refused unless replacing them is asked for. Image names with a
+line break or another control character are kept as they are in the binary model and written
+percent-encoded in the text one, whose lines they would break.
 """
 
 from __future__ import annotations
@@ -29,13 +33,15 @@ import pycolmap
 
 from pipeline.atomic import write_text_atomic
 from pipeline.mapping import largest_first, load_models
-from pipeline.paths import UnsafePathError, inside, is_within, remove_tree
+from pipeline.paths import MARKER, UnsafePathError, check_claim, claim, inside, is_within, remove_tree
 from pipeline.viewer_html import write_viewer
 from pipeline.visualize import model_geometry, plot_model_3d
 
 logger = logging.getLogger(__name__)
 
 WRITTEN = ("sparse", "points.ply", "view.png", "view.html", "summary.json", "summary.txt")
+KIND = "model"  # the marker's kind (pipeline.paths.claim)
+STAGING_PREFIX = ".model-partial-"
 
 
 @dataclass
@@ -66,13 +72,57 @@ def model_stats(index: int, rec: pycolmap.Reconstruction, images: int) -> ModelS
                       0.0 if empty else round(float(rec.compute_mean_observations_per_reg_image()), 1))
 
 
-def check_model_out(model_out: Path, data: Path, work: Path) -> None:
-    """UnsafePathError when ``--model-out`` lies inside the input (its files would be read as photos on the
-    next run) or is the work folder or the input itself."""
+def check_model_out(model_out: Path, data: Path, work: Path, out: Path | None = None, unit_keys: list[str] = (),
+                    unit_folders: list[Path] = (), overwrite: bool = False) -> None:
+    """UnsafePathError, before any work, when ``--model-out`` cannot take the models: it lies inside the
+    input (its files would be read as photos on the next run), holds the work folder or the input, lies in
+    a unit's work folder, is a file, is or holds (where a model file goes) the submission ``out``, holds files
+    this project did not write (unless ``overwrite``), or a dataset of ``unit_keys`` (``dataset/scene`` or
+    the IMC2025 dataset) would be written where a model file goes (a dataset named ``summary.txt``)."""
+    what = "--model-out"
     if is_within(model_out, data):
-        raise UnsafePathError(f"--model-out {model_out}: lies inside the input folder {data}; choose a folder outside it")
+        raise UnsafePathError(f"{what} {model_out}: lies inside the input folder {data}; choose a folder outside it")
     if is_within(work, model_out) or is_within(data, model_out):
-        raise UnsafePathError(f"--model-out {model_out}: holds the work folder or the input; choose a folder of its own")
+        raise UnsafePathError(f"{what} {model_out}: holds the work folder or the input; choose a folder of its own")
+    for folder in unit_folders:
+        if is_within(model_out, folder) or is_within(folder, model_out):
+            raise UnsafePathError(f"{what} {model_out}: overlaps the work folder {folder} of a scene; choose a folder "
+                                  "outside it")
+    check_claim(model_out, KIND, what, overwrite)
+    firsts = {k.split("/")[0] for k in unit_keys} if len(unit_keys) > 1 or any("/" not in k for k in unit_keys) else set()
+    clash = sorted(firsts & {*WRITTEN, MARKER, ".lock"})
+    if clash:
+        raise UnsafePathError(f"{what} {model_out}: the dataset {clash[0]!r} would be written where a model file goes; "
+                              "write the models of this input elsewhere, one scene at a time (--scenes)")
+    if out is not None:
+        if is_within(model_out, out):
+            raise UnsafePathError(f"{what} {model_out}: is the submission --out {out}; give them different paths")
+        if is_within(out, model_out):
+            first = Path(out).resolve().relative_to(Path(model_out).resolve()).parts[0]
+            if first in {*WRITTEN, MARKER} | firsts:
+                raise UnsafePathError(f"{what} {model_out}: the submission --out {out} lies where a model file goes")
+
+
+def clean_staging(model_out: Path) -> None:
+    """Remove the staging folders a killed run left in ``model_out`` (and in its scene folders)."""
+    if not model_out.is_dir():
+        return
+    for stale in sorted(model_out.glob(f"**/{STAGING_PREFIX}*")):
+        if stale.is_dir() and not stale.is_symlink() and is_within(stale, model_out):
+            logger.info("removing %s, left by a run that was stopped", stale)
+            remove_tree(stale, model_out)
+
+
+def _text_safe(rec: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, int]:
+    """``rec``, or a copy whose image names have their control characters (a line break would end a line of
+    images.txt) and ``%`` percent-encoded, and how many names were changed."""
+    bad = [im for im in rec.images.values() if any(ord(c) < 32 or c == "\x7f" for c in im.name)]
+    if not bad:
+        return rec, 0
+    copy = pycolmap.Reconstruction(rec)
+    for im in bad:
+        copy.images[im.image_id].name = "".join(f"%{ord(c):02X}" if ord(c) < 32 or c in "%\x7f" else c for c in im.name)
+    return copy, len(bad)
 
 
 def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: str,
@@ -84,7 +134,7 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
         logger.warning("%s: no model was reconstructed; %s is left as it was", title, out)
         return []
     out.mkdir(parents=True, exist_ok=True)
-    staging = inside(out, f".model-partial-{os.getpid()}", what="the model staging folder")
+    staging = inside(out, f"{STAGING_PREFIX}{os.getpid()}", what="the model staging folder")
     remove_tree(staging, out, protect)
     staging.mkdir()
     stats = []
@@ -93,7 +143,12 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
         folder = staging / "sparse" / str(index)
         folder.mkdir(parents=True)
         rec.write_binary(str(folder))
-        rec.write_text(str(folder))
+        text, renamed = _text_safe(rec)
+        if renamed:
+            logger.warning("%s: %d image name(s) hold a line break or another control character: written "
+                           "percent-encoded in sparse/%d/images.txt (the binary model keeps them as they are)",
+                           title, renamed, index)
+        text.write_text(str(folder))
         stats.append(model_stats(index, rec, images))
         if index == 0:
             rec.export_PLY(str(staging / "points.ply"))
@@ -130,8 +185,10 @@ def model_units(results: list, image_dirs: dict[str, Path]) -> list[tuple[str, P
 def write_models(units: list[tuple[str, Path, Path, int]], model_out: Path, protect: list[Path] = ()) -> dict[str, list[ModelStats]]:
     """``units``: (key, sparse folder, image folder, images) per scene; one scene writes into ``model_out``
     itself, several into ``model_out/<key>``. Returns the statistics per key; writes ``model_out/summary.txt``
-    too when there are several."""
+    too when there are several. ``model_out`` gets this project's marker first."""
     found = {}
+    if units:
+        claim(model_out, KIND)
     for key, sparse, image_dir, images in units:
         target = model_out if len(units) == 1 else inside(model_out, *key.split("/"), what=f"the model folder of {key}")
         found[key] = write_model(sparse, image_dir, target, images, key, protect)

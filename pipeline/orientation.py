@@ -19,6 +19,7 @@ of its images as possible come out unturned (most photos are stored upright).
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -75,11 +76,17 @@ def solve_turns(names: list[str], relations: dict[Pair, tuple[int, float, int]],
     return turns
 
 
-def detect(image_dir: Path, names: list[str], pairs: list[Pair], conf: dict) -> dict[str, int]:
-    """Degrees (0, 90, 180, 270) each image is turned by (``conf``: the ``orientation`` section)."""
+def detect(image_dir: Path, names: list[str], pairs: list[Pair], conf: dict, stop: Callable[[], bool] | None = None
+           ) -> dict[str, int]:
+    """Degrees (0, 90, 180, 270) each image is turned by (``conf``: the ``orientation`` section). Once
+    ``stop()`` is true (the time budget's end of matching) no more pairs are looked at: the turns come from
+    those seen so far (an image none of them relates is taken as upright)."""
     look = LowResSift(image_dir, names, conf["max_size"], conf["max_keypoints"], device="cpu")
     relations: dict[Pair, tuple[int, float, int]] = {}
-    for (a, b), m, F, mask in look.verified(pairs, conf["threshold_px"], 2000, with_indices=True):
+    for n, ((a, b), m, F, mask) in enumerate(look.verified(pairs, conf["threshold_px"], 2000, with_indices=True)):
+        if stop is not None and stop():
+            logger.warning("time budget: orientation from %d of %d pairs", n, len(pairs))
+            break
         if F is None or mask.sum() < 8:
             continue
         i0, i1 = m["indices0"][mask], m["indices1"][mask]

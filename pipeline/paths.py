@@ -9,15 +9,20 @@ strictly inside its root or that overlaps a protected folder (the input data).
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
+
+from pipeline.failures import InputError
+from pipeline.io.limits import shorten
 
 MAX_NAME_BYTES = 255  # a path component on ext4, xfs, btrfs, tmpfs, overlayfs
 
 
-class UnsafePathError(ValueError):
+class UnsafePathError(InputError):
     """A name or path that would leave its root (or cannot be a file name); the message says where it came from."""
 
 
@@ -25,12 +30,13 @@ def check_name(name: str, what: str) -> str:
     """``name`` if it is usable as one path component, else UnsafePathError naming ``what`` (e.g. the
     file and line it came from) and the problem."""
     problem = None
+    shown = shorten(repr(name))
     if name in ("", ".", ".."):
-        problem = f"{name!r} is not a name"
+        problem = f"{shown} is not a name"
     elif "/" in name or "\\" in name:
-        problem = f"{name!r} contains a path separator"
+        problem = f"{shown} contains a path separator"
     elif "\0" in name:
-        problem = f"{name!r} contains a NUL character"
+        problem = f"{shown} contains a NUL character"
     elif len(name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
         problem = f"a name of {len(name.encode('utf-8', 'surrogateescape'))} bytes (at most {MAX_NAME_BYTES})"
     if problem:
@@ -109,3 +115,94 @@ def protected(data: str | os.PathLike, work: str | os.PathLike, image_dirs: Iter
     if not is_within(work, data):
         return [data]
     return [data / s for s in ("train", "test") if (data / s).is_dir()] + [Path(d) for d in image_dirs]
+
+
+def check_output(out: str | os.PathLike, what: str, reads: Iterable[str | os.PathLike] = (), folder: bool = False) -> None:
+    """UnsafePathError unless a command may write ``out`` (``what`` names the option): it is not a symbolic
+    link (outputs are never written through one), not a folder where a file goes (or a file where a folder
+    goes, ``folder=True``), not one of the files of ``reads`` (what the command reads), not inside one of
+    its folders, and, for a folder, holding none of them."""
+    out = Path(out)
+    if out.is_symlink():
+        raise UnsafePathError(f"{what} {out}: is a symbolic link; outputs are never written through a link")
+    if folder and out.exists() and not out.is_dir():
+        raise UnsafePathError(f"{what} {out}: is a file, not a folder")
+    if not folder and out.is_dir():
+        raise UnsafePathError(f"{what} {out}: is a folder; give the file to write")
+    for read in reads:
+        read = Path(read)
+        if not os.path.lexists(read):
+            continue
+        if read.is_dir() and is_within(out, read):
+            raise UnsafePathError(f"{what} {out}: lies inside {read}, which this command only reads; write elsewhere")
+        if not read.is_dir() and out.resolve() == read.resolve():
+            raise UnsafePathError(f"{what} {out}: would replace the input {read}; write elsewhere")
+        if folder and is_within(read, out):
+            raise UnsafePathError(f"{what} {out}: holds {read}, which this command only reads; write elsewhere")
+
+
+MARKER = ".topicfm-sfm"  # the file that says a folder was written by this project (and by which command)
+
+
+def check_claim(folder: str | os.PathLike, kind: str, what: str, overwrite: bool = False) -> None:
+    """UnsafePathError unless ``folder`` may be written by the command of ``kind`` (e.g. ``model``): it does
+    not exist, is empty, or holds this project's marker for ``kind``; a non-empty folder without it is the
+    user's, and is written only with ``overwrite``. A file or a link is never a folder to write."""
+    folder = Path(folder)
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise UnsafePathError(f"{what} {folder}: is {'a symbolic link' if folder.is_symlink() else 'a file'}, "
+                              "not a folder")
+    if not folder.is_dir() or overwrite:
+        return
+    marker = folder / MARKER
+    if marker.is_file() and not marker.is_symlink():
+        try:
+            if marker.read_text(encoding="utf-8", errors="replace").split()[:1] == [kind]:
+                return
+        except OSError:
+            pass
+    if any(True for _ in folder.iterdir()):
+        raise UnsafePathError(f"{what} {folder}: holds files this project did not write (no {MARKER} marker of "
+                              f"{kind!r}); choose an empty folder, or allow replacing them explicitly")
+
+
+def claim(folder: str | os.PathLike, kind: str) -> Path:
+    """Create ``folder`` (checked by :func:`check_claim` before) and mark it as written by ``kind``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    marker = folder / MARKER
+    if marker.is_symlink() or (marker.exists() and not marker.is_file()):
+        remove_tree(marker, folder)
+    if not marker.is_file():
+        fd, tmp = tempfile.mkstemp(prefix=f".{MARKER}.", dir=folder)
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(f"{kind}\nwritten by topicfm-sfm-pipeline; its next runs may replace what it wrote here\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, marker)
+    return folder
+
+
+WORK_NAME_BYTES = 64  # a work folder named after a dataset or scene keeps at most this much of its name
+MAX_DATABASE_PATH_BYTES = 480  # SQLite's unix file layer takes paths of at most 512 bytes; room for its suffixes
+
+
+def work_name(name: str) -> str:
+    """The work folder's name for a dataset or scene ``name``: the name itself when it is short, else its
+    first bytes (whole characters) and a hash of all of it, so that work paths stay short (a 255-byte
+    folder name nested twice would reach SQLite's and the file system's limits)."""
+    raw = name.encode("utf-8", "surrogateescape")
+    if len(raw) <= WORK_NAME_BYTES:
+        return name
+    digest = hashlib.sha1(raw).hexdigest()[:12]
+    head = raw[:WORK_NAME_BYTES - 13].decode("utf-8", "ignore").rstrip(". ")
+    return f"{head}-{digest}"
+
+
+def check_path_length(folder: str | os.PathLike) -> None:
+    """UnsafePathError when the COLMAP database in the work folder ``folder`` would have a path longer than
+    SQLite takes (MAX_DATABASE_PATH_BYTES, with the longest file name a stage writes there)."""
+    longest = Path(folder).resolve() / ".database-per-image.db.XXXXXXXX.db-journal"
+    size = len(str(longest).encode("utf-8", "surrogateescape"))
+    if size > MAX_DATABASE_PATH_BYTES:
+        raise UnsafePathError(f"{folder}: a work path of {size} bytes, above the {MAX_DATABASE_PATH_BYTES} bytes SQLite "
+                              "takes for the database; use a shorter --work")

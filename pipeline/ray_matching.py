@@ -48,6 +48,7 @@ import shutil
 import tempfile
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,16 +58,16 @@ import numpy as np
 import ray
 import torch
 from ray.exceptions import GetTimeoutError, RayActorError
-from tqdm import tqdm
 
 from pipeline.cache import stage_key
 from pipeline.config import defaults
 from pipeline.images import ImageError, read_image
 from pipeline.io.matches_h5 import MatchesWriter, pair_identity, signature_text
 from pipeline.io.pairs_file import Pair
-from pipeline.match_pairs import ImageCache, match_pair, past
+from pipeline.match_pairs import ImageCache, match_pair
 from pipeline.matchers.base import FeatureMatcher, Matcher
 from pipeline.matchers.provider import MatcherProvider
+from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -335,7 +336,7 @@ class _Blobs:
 def run(
     matcher_config: dict, image_dir: Path, pairs: list[Pair], out: Path, identities: dict[str, str] | None = None,
     ray_conf: dict | None = None, *, signature: dict | None = None, cache_size: int = 64,
-    rotations: dict[str, int] | None = None, facts: dict | None = None, deadline: float | None = None,
+    rotations: dict[str, int] | None = None, facts: dict | None = None, stop: Callable[[], bool] | None = None,
 ) -> dict[str, int]:
     """Match ``pairs`` of ``image_dir`` into ``out`` on Ray actors; return counts (matched, failed, resumed).
 
@@ -344,7 +345,7 @@ def run(
     signature, which every actor's must equal (default: the first actor's); ``facts`` what the driver's
     matcher records in the file (:func:`pipeline.match_pairs.matcher_facts`). ``ray_conf`` is the
     ``run.ray`` section plus the options in the module docstring. Same files and counts as
-    :func:`pipeline.match_pairs.run` (``rotations`` and ``deadline`` as there: past it no new pair is given
+    :func:`pipeline.match_pairs.run` (``rotations`` and ``stop`` as there: once it says so no new pair is given
     out, the ones in flight are still written).
     """
     conf, matcher_config = _options(_plain(ray_conf or {})), _plain(matcher_config)
@@ -357,7 +358,7 @@ def run(
     try:
         todo = writer.todo(pairs, identities, counts)
         if todo:
-            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts, rotations, deadline).run(todo)
+            _Dispatcher(pool, conf, image_dir, cache_size, writer, identities, counts, rotations, stop).run(todo)
         finished = True
     finally:
         writer.close(finished=finished)
@@ -369,10 +370,10 @@ class _Dispatcher:
 
     def __init__(self, pool: _Pool, conf: dict, image_dir: Path, cache_size: int, writer: MatchesWriter,
                  identities: dict[str, str] | None, counts: dict[str, int], rotations: dict[str, int] | None,
-                 deadline: float | None = None) -> None:
+                 stop: Callable[[], bool] | None = None) -> None:
         self.pool, self.conf, self.writer, self.identities, self.counts = pool, conf, writer, identities, counts
         self.image_dir, self.cache_size, self.rotations = image_dir, cache_size, dict(rotations or {})
-        self.deadline = deadline
+        self.stop = stop
         self.blobs = _Blobs(image_dir) if conf["ship_images"] else None
         self.window = max(1, int(conf["inflight_per_worker"]))
         self.inflight: dict[Any, tuple[_Slot, int, Pair]] = {}  # ref -> (slot, actor generation, pair)
@@ -387,7 +388,7 @@ class _Dispatcher:
         stall = float(self.conf["stall_timeout_s"])
         last = time.monotonic()
         try:
-            with tqdm(total=len(todo), desc="match (ray)", unit="pair", leave=False) as bar:
+            with progress(total=len(todo), desc="match (ray)", unit="pair") as bar:
                 while self._refill():
                     ready, rest = ray.wait(list(self.inflight), num_returns=1, timeout=1.0)
                     if not ready:
@@ -409,8 +410,8 @@ class _Dispatcher:
                     ray.cancel(ref)
 
     def _refill(self) -> bool:
-        """Give every actor work up to the window (none past the deadline); False when nothing is in flight."""
-        if past(self.deadline):
+        """Give every actor work up to the window (none once ``stop`` says so); False when nothing is in flight."""
+        if self.stop is not None and self.stop():
             return bool(self.inflight)
         for slot in self.pool.slots:
             while slot.inflight < self.window:

@@ -26,17 +26,18 @@ from pathlib import Path
 
 from pipeline import database, hardware, keypoints, mapping, match_pairs, orientation, pairs, verification
 from pipeline.atomic import write_text_atomic
-from pipeline.cache import done_info, is_done, run_stage, stage_key
+from pipeline.budget import MIN_MAPPING_S, Deadline
+from pipeline.cache import done_info, is_done, read_json, run_stage, stage_key
 from pipeline.cameras import CameraPrior, camera_groups, camera_priors
 from pipeline.config import save_config
-from pipeline.failures import Interrupted
+from pipeline.failures import Interrupted, fatal_io_error
 from pipeline.images import ImageInfo, read_survey, survey_images, write_survey
 from pipeline.io.matches_h5 import read_facts
 from pipeline.io.pairs_file import Pair, read_pairs
 from pipeline.layout import SceneInput
 from pipeline.matchers.base import Matcher
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.paths import inside, remove_tree
+from pipeline.paths import inside, remove_tree, work_name
 from pipeline.runtime import seed_everything, set_colmap_log_level
 from pipeline.summary import STAGES, SceneResult
 
@@ -45,7 +46,6 @@ logger = logging.getLogger(__name__)
 __all__ = ["MATCHER_STAGES", "STAGES", "STAGE_TABLE", "SceneResult", "reconstruct_scene", "scene_work_dir", "start_run"]
 
 MATCHER_STAGES = ("pairs", "orientation", "matches")  # the stages that need the matcher (their keys, their work)
-MIN_MAPPING_SECONDS = 20.0  # the least a mapping is given when the time budget is nearly spent
 
 
 @dataclass
@@ -56,15 +56,15 @@ class SceneRun:
     work: Path
     config: dict
     matchers: MatcherProvider | None  # None: the matcher's stages were run before (stages.json)
-    deadline: float | None = None  # time.monotonic() by which the scene should be done (the time budget)
+    deadline: Deadline | None = None  # the time budget's share of this scene (None: no budget)
     infos: dict[str, ImageInfo] = field(default_factory=dict)
     priors: dict[str, CameraPrior] = field(default_factory=dict)
     groups: dict[str, int] = field(default_factory=dict)  # camera index of each image
     pairs: list[Pair] = field(default_factory=list)
     rotations: dict[str, int] = field(default_factory=dict)  # degrees each image is turned by (pipeline.orientation)
     keys: dict[str, str] = field(default_factory=dict)
-    match_counts: dict[str, int] = field(default_factory=dict)  # this run's matching (also when not marked done)
     paths: dict[str, Path] = field(default_factory=dict)
+    info: dict[str, dict] = field(default_factory=dict)  # what each stage recorded (cached) or returned (this run)
 
     @property
     def names(self) -> list[str]:
@@ -78,9 +78,12 @@ class SceneRun:
             raise RuntimeError(f"{self.scene.key}: no matcher here; its matching was done before")
         return self.matchers.get(self.config)
 
-    def seconds_left(self) -> float | None:
-        """Seconds to the scene's deadline (None: no time budget)."""
-        return None if self.deadline is None else self.deadline - time.monotonic()
+    def stop(self, stage: str) -> Callable[[], bool] | None:
+        """Whether ``stage`` should take no more work (None: no budget): the orientation look and matching
+        from the deadline's matching end on, verification from its end."""
+        if self.deadline is None:
+            return None
+        return self.deadline.matching_past if stage in ("orientation", "matches") else self.deadline.past
 
     @property
     def identities(self) -> dict[str, str]:
@@ -123,7 +126,7 @@ def _compute_orientation(s: SceneRun, out: Path) -> dict:
         why = "off (orientation.detect)" if not conf["detect"] else f"not needed ({s.matcher.name} is rotation invariant)"
         rotations: dict[str, int] = {}
     else:
-        rotations = orientation.detect(s.scene.image_dir, s.names, s.pairs, conf)
+        rotations = orientation.detect(s.scene.image_dir, s.names, s.pairs, conf, stop=s.stop("orientation"))
         turned = {n: d for n, d in rotations.items() if d}
         why = f"{len(turned)} of {len(rotations)} image(s) turned" + (
             ": " + ", ".join(f"{n} {d}" for n, d in sorted(turned.items())[:8]) if turned else "")
@@ -144,17 +147,16 @@ def _compute_matches(s: SceneRun, out: Path) -> dict:
         conf = {**s.config["matcher"], "name": s.matcher.name}
         counts = ray_matching.run(conf, s.scene.image_dir, s.pairs, out, s.match_identities, s.config["run"]["ray"],
                                   signature=s.matcher.signature(), rotations=s.rotations,
-                                  facts=match_pairs.matcher_facts(s.matcher), deadline=s.deadline)
+                                  facts=match_pairs.matcher_facts(s.matcher), stop=s.stop("matches"))
     else:
         counts = match_pairs.run(s.matcher, s.scene.image_dir, s.pairs, out, s.match_identities, rotations=s.rotations,
-                                 deadline=s.deadline)
-    s.match_counts = counts
+                                 stop=s.stop("matches"))
     # Pairs that failed or were left for lack of time are matched by the next run (the stage is not done).
     return {"counts": counts, "complete": counts["failed"] == 0 and counts.get("skipped", 0) == 0}
 
 
 def _collect_matches(s: SceneRun, out: Path, result: SceneResult) -> None:
-    counts = done_info(out).get("counts") or s.match_counts
+    counts = s.info["matches"].get("counts") or {}
     result.pairs_matched = len(s.pairs) - int(counts.get("failed", 0)) - int(counts.get("skipped", 0))
 
 
@@ -172,7 +174,7 @@ def _working_scales(s: SceneRun) -> dict[str, float]:
 
 
 def _collect_verified(s: SceneRun, out: Path, result: SceneResult) -> None:
-    result.pairs_verified = int(done_info(out)["verified"])  # what verification.run recorded
+    result.pairs_verified = int(s.info["verification"].get("verified", 0))  # what verification.run recorded
 
 
 def _timeout(s: SceneRun) -> float | None:
@@ -183,18 +185,19 @@ def _timeout(s: SceneRun) -> float | None:
 
 def _mapping_limits(s: SceneRun) -> tuple[float | None, float | None]:
     """(soft, hard) seconds for one mapping: half of ``run.colmap_timeout_s`` and all of it, the soft one
-    cut to what the time budget leaves (at least MIN_MAPPING_SECONDS), the hard one then to twice that."""
+    cut to what the time budget leaves (:meth:`pipeline.budget.Deadline.mapping_seconds`), the hard one
+    then to twice that plus 30 s."""
     hard = _timeout(s)
     soft = None if hard is None else hard / 2
-    left = s.seconds_left()
-    if left is not None:
-        soft = max(MIN_MAPPING_SECONDS, left) if soft is None else min(soft, max(MIN_MAPPING_SECONDS, left))
+    if s.deadline is not None:
+        given = s.deadline.mapping_seconds()
+        soft = given if soft is None else min(soft, given)
         hard = 2 * soft + 30 if hard is None else min(hard, 2 * soft + 30)
     return soft, hard
 
 
 def _compute_mapping(s: SceneRun, out: Path) -> dict:
-    if not done_info(s.paths["verification"])["verified"]:
+    if not int(s.info["verification"].get("verified", 0)):
         out.mkdir()
         return {"models": {}}
     soft, hard = _mapping_limits(s)
@@ -202,9 +205,8 @@ def _compute_mapping(s: SceneRun, out: Path) -> dict:
                                            s.scene.image_dir, out, hard, soft=soft)
     info: dict = {"models": {k: m.num_reg_images() for k, m in models.items()}, "cameras": len(set(s.groups.values())),
                   "mapper_models": mapped.get("mapper_models", [])}
-    left = s.seconds_left()
     if (s.config["cameras"]["fallback_per_image"] and len(set(s.groups.values())) < len(s.groups)
-            and not mapped["time_limited"] and (left is None or left > MIN_MAPPING_SECONDS)):
+            and not mapped["time_limited"] and (s.deadline is None or s.deadline.left() > MIN_MAPPING_S)):
         info["fallback"] = _check_grouping(s, out, models)
     if mapped["time_limited"]:
         info["complete"] = False  # the models are used now; the next run maps the scene again
@@ -223,8 +225,16 @@ def _check_grouping(s: SceneRun, out: Path, models: mapping.Models) -> dict:
         soft, hard = _mapping_limits(s)
         alt = mapping.run(s.config["mapping"], int(s.config["run"]["seed"]), alt_db, s.scene.image_dir, alt_out, hard,
                           soft=soft)
+    except (OSError, RuntimeError) as exc:  # a full disk, a COLMAP crash or timeout: the grouped model stands
+        why = fatal_io_error(exc) or f"{type(exc).__name__}: {exc}"
+        logger.warning("%s: the per-image camera check failed (%s); keeping the grouped model", s.scene.key, why)
+        for leftover in (alt_db, alt_out):
+            with contextlib.suppress(OSError):
+                remove_tree(leftover, s.work)
+        return {"kept": "grouped", "error": why}
     finally:
-        remove_tree(alt_db, s.work)
+        with contextlib.suppress(OSError):
+            remove_tree(alt_db, s.work)
     min_size = int(s.config["mapping"]["min_model_size"])
     (n_grouped, all_grouped, neg_grouped) = mapping.model_score(models, min_size)
     (n_alt, all_alt, neg_alt) = mapping.model_score(alt, min_size)
@@ -276,7 +286,7 @@ STAGE_TABLE: tuple[Stage, ...] = (
           lambda s: [s.config["verification"], s.config["run"]["seed"], _working_scales(s)],
           lambda s, out: verification.run(s.config["verification"], s.paths["keypoints"], s.pairs, out,
                                           seed=int(s.config["run"]["seed"]), scales=_working_scales(s),
-                                          deadline=s.deadline),
+                                          stop=s.stop("verification")),
           _collect_verified),
     Stage("database", lambda s: s.work / "database.db",
           lambda s: [s.config["cameras"], {n: asdict(p) for n, p in s.priors.items()}, s.groups],
@@ -316,12 +326,13 @@ def _survey(s: SceneRun, result: SceneResult) -> None:
 
 
 def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: MatcherProvider | None,
-                      stop_after: str | None = None, deadline: float | None = None) -> SceneResult:
+                      stop_after: str | None = None, deadline: Deadline | None = None) -> SceneResult:
     """Run every stage of one scene in ``work`` (resuming from what is cached); never raises for bad input.
 
     ``matchers=None``: the stages up to matching are not run but taken as ``stages.json`` recorded them
-    (a Ray task after the driver matched); ``deadline`` (``time.monotonic()``): the time budget's end of
-    this scene, checked inside matching, verification and mapping (what is left is done by the next run).
+    (a Ray task after the driver matched); ``deadline``: the time budget's share of this scene. When it runs
+    out, the orientation look and matching stop first, what was matched is verified and mapped within what
+    is left (:class:`pipeline.budget.Deadline`), and the scene is ``partial``: the next run does the rest.
     """
     result = SceneResult(scene.key, images=len(scene.names), problems=list(scene.problems))
     for p in scene.problems:
@@ -349,15 +360,20 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
             with _timed(result, stage.name):
                 if stage.name in recorded:
                     out, key = recorded[stage.name]
-                    result.status[stage.name] = "cached"
+                    result.status[stage.name], s.info[stage.name] = "cached", done_info(out)
                 else:
                     out = stage.output(s)
                     key = stage_key(previous, stage.depends(s))
-                    result.status[stage.name] = run_stage(out, key, functools.partial(stage.compute, s, out),
-                                                          resumable=stage.resumable)
-                # An incomplete output (pairs that failed to match) gives later stages another key, so the
-                # complete rerun does not reuse what was built on it.
-                previous = key if result.status[stage.name] != "incomplete" else stage_key(key, "incomplete")
+                    result.status[stage.name], s.info[stage.name] = run_stage(
+                        out, key, functools.partial(stage.compute, s, out), resumable=stage.resumable)
+                # An incomplete output (pairs that failed to match, or were left for lack of time) gives later
+                # stages another key, which says how far it got: neither the complete rerun nor one that gets
+                # further reuses what was built on it.
+                if result.status[stage.name] == "incomplete":
+                    previous = stage_key(key, "incomplete", s.info[stage.name])
+                    result.partial = True
+                else:
+                    previous = key
                 s.keys[stage.name], s.paths[stage.name] = key, out
                 result.files[stage.name] = out.name
                 _write_manifest(s, result)
@@ -371,10 +387,8 @@ def reconstruct_scene(scene: SceneInput, work: Path, config: dict, matchers: Mat
 
 def _recorded(s: SceneRun) -> dict[str, tuple[Path, str]]:
     """The outputs and keys ``stages.json`` recorded for the matcher's stages, each still done."""
-    try:
-        manifest = json.loads((s.work / "stages.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        manifest = {}
+    manifest = read_json(s.work / "stages.json")
+    manifest = manifest if isinstance(manifest, dict) else {}
     found = {}
     for name in MATCHER_STAGES:
         entry = manifest.get(name) or {}
@@ -407,5 +421,6 @@ def start_run(config: dict, work: Path) -> MatcherProvider:
 
 
 def scene_work_dir(work: Path, scene: SceneInput) -> Path:
-    """The scene's work folder ``work/<dataset>/<scene>``; UnsafePathError when it would lie outside ``work``."""
-    return inside(work, scene.dataset, scene.scene, what=f"the work folder of scene {scene.key}")
+    """The scene's work folder ``work/<dataset>/<scene>`` (long names shortened, :func:`pipeline.paths.work_name`);
+    UnsafePathError when it would lie outside ``work``."""
+    return inside(work, work_name(scene.dataset), work_name(scene.scene), what=f"the work folder of scene {scene.key}")

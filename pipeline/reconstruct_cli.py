@@ -7,25 +7,16 @@ import logging
 import time
 from pathlib import Path
 
-from pipeline.budget import TimeBudget
-from pipeline.config import MATCHERS, ConfigError, load_config
+from pipeline.budget import TimeBudget, budget_seconds
+from pipeline.config import MATCHERS, load_config
 from pipeline.failures import (
     EXIT_DEGRADED,
-    EXIT_INPUT,
-    EXIT_INTERRUPTED,
     EXIT_IO,
-    EXIT_LOCKED,
     EXIT_OK,
-    EXIT_TERMINATED,
-    Interrupted,
-    Terminated,
     fatal_io_error,
     terminate_on_sigterm,
 )
-from pipeline.layout import LayoutError
-from pipeline.locks import RunLockedError, run_lock
-from pipeline.matchers.provider import WeightsError
-from pipeline.paths import UnsafePathError
+from pipeline.locks import run_lock
 from pipeline.runner import plan_run, run
 from pipeline.summary import STAGES
 from pipeline.synth import make_scene
@@ -49,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-out", type=Path, default=None, metavar="MODEL",
                    help="also write each scene's models here: sparse/<k> (COLMAP binary and text, largest first), "
                         "points.ply, view.png, view.html (turn it with the mouse) and summary.txt")
+    p.add_argument("--model-overwrite", action="store_true",
+                   help="let --model-out replace files in a folder this project did not write (refused otherwise)")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
     p.add_argument("--matcher", choices=MATCHERS, help="matcher (overrides matcher.name)")
     p.add_argument("--work", type=Path, default=Path("work"), help="work folder for cached stage outputs (default ./work)")
@@ -57,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override any config key, e.g. --set verification.threshold_px=0.75 (repeatable)")
     p.add_argument("--stop-after", choices=STAGES, help="stop every scene after this stage (rerun to resume)")
-    p.add_argument("--budget-hours", type=float, default=None, metavar="H",
+    p.add_argument("--budget-hours", default=None, metavar="H",
                    help="a time budget for the whole run: each scene (IMC2025: dataset) gets its share of what is "
                         "left, with cheaper settings when it would overrun, and stops at its share's end")
     p.add_argument("--fresh", action="store_true",
@@ -88,36 +81,22 @@ def cli(argv: list[str]) -> int:
         overrides.append(f"matcher.name={args.matcher}")
     terminate_on_sigterm()
     started = time.monotonic()
+    # Bad input, a busy folder, Ctrl-C and SIGTERM: one line and the exit code (pipeline.cli.run_command).
+    config = load_config(args.config, overrides)
+    total = None if args.budget_hours is None else budget_seconds(args.budget_hours)
+    if args.work.exists() and not args.work.is_dir():
+        logger.error("--work %s: is a file, not a folder", args.work)
+        return EXIT_IO
     try:
-        config = load_config(args.config, overrides)
-        if args.budget_hours is not None and not args.budget_hours > 0:
-            raise ConfigError(f"--budget-hours {args.budget_hours}: must be a positive number of hours")
-        if args.work.exists() and not args.work.is_dir():
-            logger.error("--work %s: is a file, not a folder", args.work)
-            return EXIT_IO
         with run_lock(args.work):  # run() takes the submission's lock once --out is checked
             given = args.photos if args.photos is not None else args.data
             data = given if given is not None else default_data(args.work)
             budget = None
-            if args.budget_hours is not None:
+            if total is not None:
                 plan = plan_run(data, args.work, args.split, args.scenes)
-                budget = TimeBudget(args.budget_hours * 3600 - (time.monotonic() - started),
-                                    {u.key: len(u.names) for u in plan.units})
+                budget = TimeBudget(total - (time.monotonic() - started), {u.key: len(u.names) for u in plan.units})
             summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
-                          fresh=args.fresh, budget=budget, model_out=args.model_out)
-    except (ConfigError, LayoutError, WeightsError, UnsafePathError) as exc:
-        logger.error("%s", exc)
-        return EXIT_INPUT
-    except RunLockedError as exc:
-        logger.error("%s", exc)
-        return EXIT_LOCKED
-    except Interrupted as exc:
-        logger.error("%s", exc)
-        return exc.exit_code
-    except KeyboardInterrupt as exc:
-        logger.error("%s; rerun the same command to resume",
-                     "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted")
-        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+                          fresh=args.fresh, budget=budget, model_out=args.model_out, model_overwrite=args.model_overwrite)
     except OSError as exc:
         message = fatal_io_error(exc)
         if message is None:

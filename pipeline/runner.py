@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.atomic import write_text_atomic
-from pipeline.budget import TimeBudget
+from pipeline.budget import Deadline, TimeBudget
 from pipeline.failures import fatal_io_error
 from pipeline.images import IMAGE_EXTENSIONS
 from pipeline.imc2025.layout import detect_imc2025
@@ -43,8 +43,20 @@ from pipeline.layout import detect_layout, imc2025_split
 from pipeline.locks import run_lock
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.metrics.imc2025 import OUTLIERS
-from pipeline.model_out import check_model_out, model_units, write_models
-from pipeline.paths import check_removable, check_roots, inside, protected, remove_tree
+from pipeline.model_out import KIND as MODEL_KIND
+from pipeline.model_out import check_model_out, clean_staging, model_units, write_models
+from pipeline.paths import (
+    UnsafePathError,
+    check_path_length,
+    check_removable,
+    check_roots,
+    claim,
+    inside,
+    is_within,
+    protected,
+    remove_tree,
+    work_name,
+)
 from pipeline.reconstruct import reconstruct_scene, scene_work_dir, start_run
 from pipeline.submission import read_previous_submission, write_submission
 from pipeline.summary import RunSummary, SceneResult
@@ -63,7 +75,7 @@ class Unit:
     folder: Path  # its work folder
     image_dir: Path
     problems: list[str]
-    reconstruct: Callable[..., Result]  # (folder, config, matchers, stop_after, deadline) -> result
+    reconstruct: Callable[..., Result]  # (folder, config, matchers, stop_after, Deadline or None) -> result
     entry_keys: list[Any]  # the submission entries that are this unit's
     new_entries: Callable[[Any], dict]  # the unit's entries from its result (only when it was finished)
     scene: Any = None  # the SceneInput of a scene unit (Ray's scene tasks run it)
@@ -88,17 +100,29 @@ class Plan:
     guarded: list[Path]  # the input folders no deletion may touch
 
 
+def _registered(values: Any) -> int:
+    """How many of a unit's entries hold a pose (IMC2025 entries are (label, pose or None))."""
+    return sum(1 for v in values if not (isinstance(v, tuple) and len(v) == 2 and isinstance(v[0], str) and v[1] is None))
+
+
 def replace_rows(entries: dict, unit: Unit, result: Result) -> int:
     """The one rule for a unit's rows: when it ran to the end (``result.finished``) its earlier entries are
-    dropped and this run's put in; otherwise the earlier ones stay. Returns how many earlier ones stayed."""
+    dropped and this run's put in; otherwise the earlier ones stay. A unit that ran to the end with part of
+    its work left (``result.partial``: time ran out) replaces them only when it registers at least as many.
+    Returns how many earlier ones stayed."""
+    earlier = [entries[k] for k in unit.entry_keys if k in entries]
     if not result.finished:
-        kept = sum(k in entries for k in unit.entry_keys)
-        if kept:
-            logger.warning("%s was not finished: keeping its %d row(s) from the earlier submission", unit.key, kept)
-        return kept
+        if earlier:
+            logger.warning("%s was not finished: keeping its %d row(s) from the earlier submission", unit.key, len(earlier))
+        return len(earlier)
+    new = unit.new_entries(result)
+    if result.partial and _registered(earlier) > _registered(new.values()):
+        logger.warning("%s was cut short (%d registered) and the earlier submission has more: keeping its %d row(s)",
+                       unit.key, _registered(new.values()), _registered(earlier))
+        return len(earlier)
     for k in unit.entry_keys:
         entries.pop(k, None)
-    entries.update(unit.new_entries(result))
+    entries.update(new)
     return 0
 
 
@@ -113,7 +137,7 @@ def _scene_plan(data: Path, work: Path, split: str | None, only: list[str] | Non
             return {(scene.dataset, scene.scene, name): pose for name, pose in result.poses.items()}
 
         def rebuild(folder: Path, config: dict, matchers: MatcherProvider | None, stop_after: str | None,
-                    deadline: float | None, scene: Any = scene) -> SceneResult:
+                    deadline: Deadline | None, scene: Any = scene) -> SceneResult:
             return reconstruct_scene(scene, folder, config, matchers, stop_after, deadline)
 
         units.append(Unit(scene.key, scene.names, scene_work_dir(work, scene), scene.image_dir, scene.problems, rebuild,
@@ -135,10 +159,10 @@ def _dataset_plan(data: Path, work: Path, split: str | None, only: list[str] | N
                     for name, label in result.clustering.labels().items() if label != OUTLIERS}
 
         def rebuild(folder: Path, config: dict, matchers: MatcherProvider | None, stop_after: str | None,
-                    deadline: float | None, d: Any = d) -> DatasetResult:
+                    deadline: Deadline | None, d: Any = d) -> DatasetResult:
             return reconstruct_dataset(d, folder, config, matchers, stop_after, deadline)
 
-        units.append(Unit(d.dataset, d.names, inside(work, d.dataset, what=f"the work folder of dataset {d.dataset}"),
+        units.append(Unit(d.dataset, d.names, inside(work, work_name(d.dataset), what=f"the work folder of dataset {d.dataset}"),
                           d.image_dir, d.problems, rebuild, [(d.dataset, r.name) for r in d.rows], new))
     rows = layout.rows
     return Plan("imc2025", layout.describe(), layout.split, units, lambda path: read_previous_imc2025(path, rows),
@@ -157,14 +181,15 @@ def plan_run(data: str | Path, work: str | Path, split: str | None = None, only:
 
 def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "work", scenes: list[str] | None = None,
         split: str | None = None, stop_after: str | None = None, fresh: bool = False,
-        budget: TimeBudget | None = None, model_out: str | Path | None = None) -> RunSummary:
+        budget: TimeBudget | None = None, model_out: str | Path | None = None, model_overwrite: bool = False) -> RunSummary:
     """Reconstruct every unit of ``data`` (see the module docstring) and write the submission ``out``.
 
     ``scenes``: only these scenes (``dataset/scene`` or ``scene``; IMC2025: datasets); ``split``: train or
     test; ``stop_after``: a stage every unit stops after (rerun to resume); ``fresh``: each unit's cached
     stages are cleared before it is redone (its rows are replaced only once it is); ``budget``: the time
     budget that gives each unit its config and deadline (:class:`pipeline.budget.TimeBudget`); ``model_out``:
-    where each scene's models are written at the end (:mod:`pipeline.model_out`; not with ``stop_after``).
+    where each scene's models are written at the end (:mod:`pipeline.model_out`; not with ``stop_after``), checked
+    before any work (``model_overwrite``: it may hold files this project did not write).
     """
     t0 = time.perf_counter()
     work, out, data = Path(work), Path(out), Path(data)
@@ -173,12 +198,20 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
         plan = plan_run(data, work, split, scenes, out)
         logger.info("found %s", plan.describe)
         check_roots(data, work, out, IMAGE_EXTENSIONS)
-        if model_out is not None:
-            check_model_out(Path(model_out), data, work)
         for unit in plan.units:  # every folder a unit writes or deletes, checked before any work
+            check_path_length(unit.folder)
+            if is_within(out, unit.folder):
+                raise UnsafePathError(f"--out {out}: lies in the work folder {unit.folder} of {unit.key}, whose files "
+                                      "the stages write; write the submission elsewhere")
             if fresh:
                 check_removable(unit.folder, work, plan.guarded)
+        if model_out is not None:
+            check_model_out(Path(model_out), data, work, out, [u.key for u in plan.units], [u.folder for u in plan.units],
+                            model_overwrite)
         held.enter_context(run_lock(work, out))  # the submission's lock, once --out is known to be safe
+        if model_out is not None and stop_after is None:  # marked as this project's, locked, a killed run's staging gone
+            held.enter_context(run_lock(claim(Path(model_out), MODEL_KIND), what="model folder"))
+            clean_staging(Path(model_out))
         matchers = start_run(config, work)
         # Kept until each unit is redone (with fresh too): a killed rerun never leaves fewer rows than before.
         entries = plan.read_previous(out)
@@ -213,14 +246,14 @@ def _prepare(unit: Unit, work: Path, fresh: bool, guarded: list[Path]) -> Path:
 def _units_in_order(plan: Plan, work: Path, config: dict, matchers: MatcherProvider, entries: dict, out: Path,
                     fresh: bool, stop_after: str | None, budget: TimeBudget | None) -> list[Result]:
     """Every unit, one after another, under the budget; the submission is rewritten after each."""
-    started = time.perf_counter()
+    started = budget.clock() if budget is not None else 0.0
     results = []
     for unit in plan.units:
         logger.info("%s: %d image(s)", unit.key, len(unit.names))
         unit_config, deadline = config, None
         if budget is not None:
-            unit_config = budget.plan(unit, config, time.perf_counter() - started)
-            deadline = time.monotonic() + budget.decisions[-1].share
+            unit_config = budget.plan(unit, config, budget.clock() - started)
+            deadline = budget.deadline()
         try:
             result = unit.reconstruct(_prepare(unit, work, fresh, plan.guarded), unit_config, matchers, stop_after,
                                       deadline)

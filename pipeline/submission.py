@@ -14,7 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.atomic import write_csv_atomic
+from pipeline.failures import InputError
 from pipeline.geometry import Pose
+from pipeline.io.limits import MAX_TABLE_BYTES, open_text
 from pipeline.layout import SUBMISSION_COLUMNS, Row
 
 logger = logging.getLogger(__name__)
@@ -59,9 +61,9 @@ def earlier_records(path: str | Path) -> list[dict[str, str]]:
     if not path.is_file():
         return []
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
+        with open_text(path, MAX_TABLE_BYTES, "earlier submission") as fh:
             return list(csv.DictReader(fh))
-    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+    except (OSError, UnicodeDecodeError, csv.Error, InputError) as exc:
         logger.warning("%s: earlier submission unreadable (%s); not keeping its rows", path, exc)
         return []
 

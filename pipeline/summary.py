@@ -29,6 +29,7 @@ class SceneResult:
     problems: list[str] = field(default_factory=list)
     error: str | None = None
     kept_previous: int = 0  # registered rows kept from the earlier submission (scene not finished)
+    partial: bool = False  # a stage could not do all its work (time ran out, pairs failed): a rerun does the rest
     poses: dict[str, Pose] = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -63,8 +64,12 @@ class SceneResult:
         if "mapping" not in self.status:
             why = "; ".join(self.problems[:2]) or "stopped before mapping"
             return f"{self.key}: not reconstructed ({why})"
+        left = ", ".join(k for k, v in self.status.items() if v == "incomplete")
+        unfinished = f"{left} did not finish (time ran out or pairs failed); rerun the same command to do the rest"
         if self.best_model is None:
-            return f"{self.key}: no model could be reconstructed"
+            return f"{self.key}: no model could be reconstructed" + (f": {unfinished}" if self.partial else "")
+        if self.partial:
+            return f"{self.key}: {self.registered}/{self.images} registered, but {unfinished}"
         return None
 
     def to_json(self) -> dict:

@@ -7,27 +7,27 @@ Reads the merged keypoints and matches of ``keypoints.h5``; writes ``verified.h5
 from __future__ import annotations
 
 import logging
-import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from pipeline.geometry import estimate_fundamental
 from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
 from pipeline.io.pairs_file import Pair
 from pipeline.io.verified_h5 import Verified, write_verified
+from pipeline.progress import progress
 
 logger = logging.getLogger(__name__)
 
 
 def run(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed: int = 0,
-        scales: dict[str, float] | None = None, deadline: float | None = None) -> dict[str, int]:
+        scales: dict[str, float] | None = None, stop: Callable[[], bool] | None = None) -> dict[str, int]:
     """Verify every pair's merged matches (``conf``: the ``verification`` section); write ``out``; return counts.
 
     ``threshold_px`` is in original-image pixels, or, with ``scale_threshold``, in pixels of the
     matcher's working resolution: multiplied per pair by the mean of the two images' ``scales``
-    (original / working size, never below 1). Past ``deadline`` (``time.monotonic()``) the pairs left
+    (original / working size, never below 1). Once ``stop()`` is true (the time budget's end) the pairs left
     are not verified: the output then says ``complete: false`` and the next run verifies them all.
     """
     keypoints = read_keypoints(keypoints_path)
@@ -36,8 +36,8 @@ def run(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed: in
     num_matches: dict[Pair, int] = {}
     min_inliers = int(conf["min_inliers"])
     skipped = 0
-    for n, (a, b) in enumerate(tqdm(pairs, desc="verify", unit="pair", leave=False)):
-        if deadline is not None and time.monotonic() > deadline:
+    for n, (a, b) in enumerate(progress(pairs, desc="verify", unit="pair")):
+        if stop is not None and stop():
             skipped = len(pairs) - n
             logger.warning("time budget: %d of %d pairs left unverified", skipped, len(pairs))
             break

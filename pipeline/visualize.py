@@ -6,7 +6,6 @@ into an ``Axes`` the caller owns, so notebooks and scripts share the same code.
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from collections.abc import Mapping
@@ -16,10 +15,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipeline.cache import read_json
 from pipeline.images import read_image
 from pipeline.io.matches_h5 import read_matches
 from pipeline.io.pairs_file import Pair, read_pairs
 from pipeline.mapping import poses_by_name
+from pipeline.match_pairs import ImageCache, match_pair
+from pipeline.matchers.base import Matcher
 from pipeline.metrics.rotations import camera_centres as metric_camera_centres
 
 if TYPE_CHECKING:
@@ -113,8 +115,8 @@ def matches_file(scene_work: str | Path) -> Path:
     """The matches file the last run of a scene used, as recorded in its ``stages.json``."""
     manifest = Path(scene_work) / "stages.json"
     try:
-        path = Path(scene_work) / json.loads(manifest.read_text(encoding="utf-8"))["matches"]["file"]
-    except (OSError, ValueError, KeyError):
+        path = Path(scene_work) / read_json(manifest)["matches"]["file"]  # type: ignore[index]
+    except (TypeError, KeyError):
         raise FileNotFoundError(f"{manifest}: no matches stage recorded (run the pipeline with stop_after='matches' first)") from None
     if not path.is_file():
         raise FileNotFoundError(f"{path}: recorded in {manifest} but missing (rerun the pipeline)")
@@ -136,6 +138,25 @@ def draw_scene_pair(image_dir: str | Path, scene_work: str | Path, path: str | P
     m = matches[best]
     draw_matches(image_dir / best[0], image_dir / best[1], m["keypoints0"], m["keypoints1"], path,
                  confidence=m["confidence"], title=f"{best[0]} - {best[1]}: {len(m['keypoints0'])} matches ({source.name})")
+    return best, len(m["keypoints0"])
+
+
+def preview_pair(matcher: Matcher, image_dir: str | Path, pairs_path: str | Path, path: str | Path,
+                 max_pairs: int = 3) -> tuple[Pair, int]:
+    """Match a few pairs of a scene in memory and draw the one with the most matches into ``path``: a look at
+    the matcher that costs seconds whatever the size of the scene (the notebook's demo cell). The pairs
+    are the first ``max_pairs`` of ``pairs.txt`` that hold its first image. Returns the pair and its matches."""
+    pairs = read_pairs(pairs_path)
+    if not pairs:
+        raise ValueError(f"{pairs_path} lists no pairs")
+    chosen = [p for p in pairs if pairs[0][0] in p][:max(1, int(max_pairs))]
+    cache = ImageCache(Path(image_dir), matcher, len(chosen) + 1)
+    found = {p: match_pair(matcher, cache, *p) for p in chosen}
+    best = max(chosen, key=lambda p: len(found[p]["keypoints0"]))  # the first on ties
+    m = found[best]
+    draw_matches(Path(image_dir) / best[0], Path(image_dir) / best[1], m["keypoints0"], m["keypoints1"], path,
+                 confidence=m.get("confidence"), title=f"{best[0]} - {best[1]}: {len(m['keypoints0'])} matches "
+                                                      f"({matcher.name}, best of {len(chosen)} pair(s))")
     return best, len(m["keypoints0"])
 
 

@@ -306,14 +306,14 @@ def test_unreadable_file_is_one_line(tmp_path, capsys, monkeypatch):
     labels_csv, thresholds_csv, labels = small_labels(tmp_path)
     submission = tmp_path / "locked.csv"
     as_submission(labels).to_csv(submission, index=False)
-    real = Path.read_bytes
+    import pipeline.io.limits
 
-    def read_bytes(self: Path) -> bytes:
-        if self.name == "locked.csv":  # chmod 000 does not stop root: fake the refusal
-            raise PermissionError(13, "Permission denied", str(self))
-        return real(self)
+    def refusing_open(path, *args, **kwargs):
+        if Path(path).name == "locked.csv":  # chmod 000 does not stop root: fake the refusal
+            raise PermissionError(13, "Permission denied", str(path))
+        return open(path, *args, **kwargs)
 
-    monkeypatch.setattr(Path, "read_bytes", read_bytes)
+    monkeypatch.setattr(pipeline.io.limits, "open", refusing_open, raising=False)  # what the bounded reader opens with
     rc, _, err = run_cli(evaluate_args(labels_csv, thresholds_csv, submission, "imc2024"), capsys)
     assert rc == 2 and err == f"error: {submission}: cannot be read (Permission denied)\n"
 

@@ -235,3 +235,25 @@ def test_a_budget_smaller_than_the_work_ends_in_time_with_every_row(tmp_path: Pa
     assert "all 15 rows present and well-formed" in validate
     done, budget = map(float, re.search(r"notebook done at (\d+)s of a (\d+)s budget", validate).groups())
     assert budget == round(TIGHT_HOURS * 3600) and done <= budget + MARGIN_S, validate
+    # The output is a few lines per stage: no progress bars, no COLMAP log lines, no terminal colours.
+    text = "".join(_text(c) for c in nb.cells if c.cell_type == "code")
+    assert len(text) < 30_000 and "\x1b" not in text and "\r" not in text
+    assert not re.search(r"^[IWEF]\d{4,8} \d\d:\d\d:\d\d", text, re.M), "COLMAP's log lines reached the notebook"
+
+
+@pytest.mark.parametrize("max_pairs", [1, 3])
+def test_the_demo_cell_matches_a_bounded_few_pairs(kaggle: Path, tmp_path: Path, max_pairs: int) -> None:
+    from pipeline.io.pairs_file import exhaustive_pairs, write_pairs
+    from pipeline.matchers import load_matcher
+    from pipeline.visualize import preview_pair
+
+    images = kaggle / "synth" / "train" / "synthetic" / "box-scene" / "images"
+    names = sorted(p.name for p in images.glob("*.png"))
+    write_pairs(tmp_path / "pairs.txt", exhaustive_pairs(names))  # 28 pairs: the demo must not match them all
+    matcher = load_matcher("sift", max_keypoints=1000)
+    calls = []
+    original = matcher.match_features
+    matcher.match_features = lambda *a, **k: calls.append(1) or original(*a, **k)
+    pair, n = preview_pair(matcher, images, tmp_path / "pairs.txt", tmp_path / "m.png", max_pairs=max_pairs)
+    assert len(calls) == max_pairs and pair[0] == names[0] and n > 100
+    assert (tmp_path / "m.png").stat().st_size > 10_000

@@ -320,7 +320,7 @@ def test_leftovers_of_a_crashed_database_write_are_removed(scene6: Path, tmp_pat
 
 
 @pytest.mark.slow
-def test_a_full_disk_in_the_camera_fallback_is_exit_1_and_leaves_nothing(scene6: Path, tmp_path: Path) -> None:
+def test_a_full_disk_in_the_camera_fallback_keeps_the_grouped_model_and_leaves_nothing(scene6: Path, tmp_path: Path) -> None:
     disk = tmp_path / "disk"
     disk.mkdir()
     proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1600k", "tmpfs", str(disk)], capture_output=True, text=True)
@@ -330,9 +330,12 @@ def test_a_full_disk_in_the_camera_fallback_is_exit_1_and_leaves_nothing(scene6:
         root = tmp_path / "data"
         make_scene(root, n_images=8, seed=0, size=(320, 240))
         proc = cli(*fast_args(root, tmp_path / "s.csv", disk / "w"), timeout=600)
-        assert proc.returncode == 1, proc.stderr[-3000:]
+        # The grouped model was built before the disk filled up: it stands, named ENOSPC in one line (a write after
+        # it that finds the disk full still stops the run with exit 1, its rows already written).
+        assert proc.returncode in (0, 1), proc.stderr[-3000:]
         assert "No space left on device" in proc.stderr and "Traceback" not in proc.stderr
         assert "Aborted" not in proc.stderr and "*** Check failure" not in proc.stderr
+        assert len(registered_rows(tmp_path / "s.csv")) == 8
         assert not [p for p in disk.rglob(".*") if p.is_file() and not p.name.endswith(".lock")]
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)

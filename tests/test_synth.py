@@ -14,6 +14,7 @@ import pytest
 
 from pipeline import synth
 from pipeline.cli import main as pipeline_main
+from pipeline.paths import MARKER
 
 # The column lists of the shared IMC2023 train files (../shared/data/imc/train), hardcoded on purpose.
 IMC_LABEL_COLUMNS = ["dataset", "scene", "image_path", "rotation_matrix", "translation_vector"]
@@ -478,8 +479,8 @@ def test_imc2025_dataset(tmp_path: Path) -> None:
     assert pipeline_main(["synth", "--imc2025", "--out", str(tmp_path / "two"), "--scenes", "2", "--distractors", "3",
                           "--images", "4", "--size", "160x120", "--seed", "3", "--sample-submission"]) == 0
 
-    def files(root: Path) -> dict[str, bytes]:
-        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    def files(root: Path) -> dict[str, bytes]:  # the command line also marks the folder as written by synth
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file() and p.name != MARKER}
 
     assert files(tmp_path / "two") == files(tmp_path / "one")
     other = synth.make_imc2025(tmp_path / "three", **{**options, "seed": 4})

@@ -346,7 +346,11 @@ def test_one_exp_logsumexp_falls_back_on_wide_similarities() -> None:
 # one keypoint of 94 (7.8 px) says nothing about the rest; the share within 1 px does.
 # On an AMD EPYC (AVX2) torch emulates bf16 and oneDNN refuses the fused op, so each block rounds to
 # bf16 twice again: fast kept 92.6%, plus 93.3% with 93.75% of its keypoints within 1 px (7 of 112).
-BF16_BOUNDS = {"fast": (0.92, 0.04, 0.92), "plus": (0.92, 0.1, 0.92)}  # min share, max median px, min share <= 1 px
+# On an AMD EPYC with AVX-512 BF16 (Zen 4; native bf16 products, fused op probed) fast kept 93.6% (88 of 94),
+# plus 88.3% (53 of 60): the 7 it lost all had a confidence below the median (0.04-0.28 against 0.51). With
+# 60 matches one match is 1.7 points, so the share is bounded loosely and what must hold everywhere is
+# checked instead: every fp32 match at least as confident as the median is kept.
+BF16_BOUNDS = {"fast": (0.85, 0.04, 0.92), "plus": (0.85, 0.1, 0.92)}  # min share, max median px, min share <= 1 px
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -364,6 +368,9 @@ def test_bf16_agrees_with_fp32_on_fixture(topicfm_fixtures: Path, manifest: dict
     pairs = [(index[(i, j)], n) for n, (i, j) in enumerate(zip(out["i_ids"].tolist(), out["j_ids"].tolist())) if (i, j) in index]
     min_share, max_median, min_within_1px = BF16_BOUNDS[variant]
     assert len(pairs) >= min_share * len(index)
+    kept = {k for k, _ in pairs}
+    confident = {k for k in range(len(index)) if float(ref["mconf"][k]) >= float(ref["mconf"].median())}
+    assert confident <= kept, f"{len(confident - kept)} of the {len(confident)} most confident fp32 matches lost in bf16"
     a, b = torch.tensor(pairs).T
     dist = torch.cat([(ref[k][a] - out[k][b]).norm(dim=1) for k in ("mkpts0_f", "mkpts1_f")])
     assert float(dist.median()) <= max_median and float((dist <= 1.0).float().mean()) >= min_within_1px

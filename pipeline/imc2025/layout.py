@@ -10,11 +10,11 @@ Without it every image found is a row, datasets and images sorted by name, ``ima
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from pipeline.images import list_images
-from pipeline.layout import LayoutError, Row, SceneInput, image_name, imc2025_split, read_csv_rows
+from pipeline.layout import LayoutError, Row, SceneInput, image_name, imc2025_split, on_disk, read_csv_rows, sample_submission, spellings
 from pipeline.metrics.imc2025 import SUBMISSION_COLUMNS
 
 logger = logging.getLogger(__name__)
@@ -31,11 +31,12 @@ class Imc2025Row:
     image_id: str
     dataset: str
     image: str
+    file: str = ""  # the image's file name as spelled on disk, when it differs (Unicode normal forms)
 
     @property
     def name(self) -> str:
         """The file name inside the dataset folder."""
-        return image_name(self.image)
+        return self.file or image_name(self.image)
 
 
 @dataclass
@@ -111,9 +112,17 @@ def read_imc2025_sample(path: Path) -> list[Imc2025Row]:
 
 
 def _dataset(split_dir: Path, dataset: str, rows: list[Imc2025Row], source: str) -> DatasetInput:
-    """The dataset folder ``split_dir/dataset`` with the images of ``rows`` that exist there."""
+    """The dataset folder ``split_dir/dataset`` with the images of ``rows`` that exist there (names that
+    differ from the files' only in their Unicode normal form find them; ``rows`` are updated in place)."""
     folder = split_dir / dataset
+    if not folder.is_dir() and split_dir.is_dir():
+        folder = split_dir / on_disk(dataset, spellings(p.name for p in split_dir.iterdir() if p.is_dir()))
     found = {p.name for p in list_images(folder)} if folder.is_dir() else set()
+    disk = spellings(found)
+    for i, r in enumerate(rows):
+        spelled = on_disk(r.name, disk, found)
+        if spelled != r.name:
+            rows[i] = replace(r, file=spelled)
     data = DatasetInput(dataset, folder, rows, sorted({r.name for r in rows} & found))
     if not folder.is_dir():
         data.problems.append(f"{folder}: dataset folder named in {source} does not exist; its {len(rows)} row(s) "
@@ -137,8 +146,8 @@ def detect_imc2025(root: str | Path, split: str | None = None, datasets: list[st
     if chosen is None:
         raise LayoutError(f"{root}: not an IMC2025 layout (expected train/<dataset>/*.png or test/<dataset>/*.png)")
     split_dir = root / chosen
-    sample = root / "sample_submission.csv"
-    if sample.is_file():
+    sample = sample_submission(root)
+    if sample is not None:
         rows = read_imc2025_sample(sample)
         source = sample.name
     else:
@@ -157,4 +166,6 @@ def detect_imc2025(root: str | Path, split: str | None = None, datasets: list[st
         if sample is None:
             rows = [r for r in rows if r.dataset in by_dataset]
     found = [_dataset(split_dir, d, by_dataset[d], source) for d in sorted(by_dataset)]
+    respelled = {(r.image_id, r.dataset, r.image): r for d in found for r in d.rows if r.file}
+    rows = [respelled.get((r.image_id, r.dataset, r.image), r) for r in rows]
     return Imc2025Layout(root, chosen, found, rows, sample)

@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.budget import Deadline
 from pipeline.config import overlay_profile
 from pipeline.geometry import Pose
 from pipeline.images import read_survey
@@ -65,6 +66,11 @@ class DatasetResult:
         return self.dataset
 
     @property
+    def partial(self) -> bool:
+        """Whether a scene run of the dataset could not do all its work (time ran out, pairs failed)."""
+        return any(s.partial for s in self.scenes)
+
+    @property
     def finished(self) -> bool:
         """Whether the dataset was clustered: its rows are then this run's."""
         return self.clustering is not None and self.error is None
@@ -93,6 +99,9 @@ class DatasetResult:
             return f"{self.dataset}: failed ({self.error})"
         if self.clustering is None:
             return f"{self.dataset}: not clustered ({'; '.join(self.problems[:2]) or 'stopped early'})"
+        if self.partial:
+            return f"{self.dataset}: clustered, but a stage did not finish (time ran out or pairs failed); rerun the " \
+                   "same command to do the rest"
         return None
 
     def to_json(self) -> dict:
@@ -146,9 +155,9 @@ def _seed_matches(whole: SceneResult, whole_work: Path, work: Path) -> None:
 
 
 def reconstruct_dataset(data: DatasetInput, work: Path, config: dict, matchers: MatcherProvider | None,
-                        stop_after: str | None = None, deadline: float | None = None) -> DatasetResult:
+                        stop_after: str | None = None, deadline: Deadline | None = None) -> DatasetResult:
     """Reconstruct one dataset folder in ``work`` and cluster its images (see the module docstring);
-    ``deadline`` (``time.monotonic()``) is the time budget's end of the dataset, passed to every scene run."""
+    ``deadline`` is the time budget's share of the dataset, shared by every scene run."""
     t0 = time.perf_counter()
     conf = dataset_config(config)
     result = DatasetResult(data.dataset, len(data.names))

@@ -8,8 +8,10 @@ from pathlib import Path
 
 import h5py
 
+from pipeline.failures import InputError
 
-class UnreadableFileError(ValueError):
+
+class UnreadableFileError(InputError):
     """A stage's input file that cannot be read (truncated, overwritten, not HDF5); the message names it."""
 
 

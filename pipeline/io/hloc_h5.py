@@ -14,11 +14,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from pipeline.atomic import h5_atomic
+from pipeline.failures import InputError
 from pipeline.io.h5 import read_h5
+from pipeline.io.limits import shorten
 from pipeline.io.pairs_file import Pair
+
+
+class HlocFileError(InputError):
+    """A features.h5 / matches.h5 entry that cannot be used (shape, index range, non-finite values); the
+    message names the file and the image or pair."""
 
 
 def names_to_pair(name0: str, name1: str) -> str:
@@ -54,29 +62,61 @@ def write_matches(path: Path, matches: dict[Pair, np.ndarray], scores: dict[Pair
 
 def read_features(path: Path, names: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """(keypoints float32 (N, 2), scores float32 (N,)) of each of ``names`` present in ``features.h5``
-    (scores of 1 when the file has none)."""
+    (scores of 1 when the file has none). HlocFileError for keypoints that are not (N, 2) finite numbers,
+    or scores that do not give one finite value per keypoint."""
     out = {}
     with read_h5(path) as fh:
         for name in names:
-            if name in fh and "keypoints" in fh[name]:
-                kp = np.asarray(fh[name]["keypoints"][()], np.float32).reshape(-1, 2)
-                sc = np.asarray(fh[name]["scores"][()], np.float32) if "scores" in fh[name] else np.ones(len(kp), np.float32)
+            if name in fh and isinstance(fh[name], h5py.Group) and "keypoints" in fh[name]:
+                where = f"{path}: image {shorten(repr(name))}"
+                raw = np.asarray(fh[name]["keypoints"][()])
+                if raw.ndim != 2 or raw.shape[1] < 2 or not np.issubdtype(raw.dtype, np.number):
+                    raise HlocFileError(f"{where}: keypoints of shape {raw.shape} ({raw.dtype}); expected (N, 2) numbers")
+                kp = np.ascontiguousarray(raw[:, :2], np.float32)
+                if not np.isfinite(kp).all():
+                    raise HlocFileError(f"{where}: {int((~np.isfinite(kp)).any(axis=1).sum())} keypoint(s) are nan or inf")
+                sc = np.asarray(fh[name]["scores"][()], np.float32).reshape(-1) if "scores" in fh[name] else np.ones(len(kp), np.float32)
+                if len(sc) != len(kp) or not np.isfinite(sc).all():
+                    raise HlocFileError(f"{where}: {len(sc)} scores for {len(kp)} keypoints, or some are nan or inf")
                 out[name] = (kp, sc)
     return out
 
 
-def read_pair_matches(path: Path, pairs: list[Pair]) -> dict[Pair, tuple[np.ndarray, np.ndarray]]:
-    """Index pairs (int64 (M, 2): image 0's keypoint, image 1's) and scores of each pair found in ``matches.h5``."""
+def read_pair_matches(path: Path, pairs: list[Pair], sizes: dict[str, int] | None = None
+                      ) -> dict[Pair, tuple[np.ndarray, np.ndarray]]:
+    """Index pairs (int64 (M, 2): image 0's keypoint, image 1's) and scores of each pair found in ``matches.h5``.
+
+    ``sizes`` (image name -> number of keypoints) checks the indices: ``matches0`` must hold one entry per
+    keypoint of the pair's first image, each -1 or an index of the second image's keypoints.
+    HlocFileError names the file and the pair otherwise (and for
+    non-finite scores, or entries that are not 1-D integer arrays).
+    """
     out = {}
     with read_h5(path) as fh:
         for a, b in pairs:
             forward, backward = names_to_pair(a, b), names_to_pair(b, a)
             key = forward if forward in fh else backward if backward in fh else None
-            if key is None:
+            if key is None or not isinstance(fh[key], h5py.Group) or "matches0" not in fh[key]:
                 continue
-            m0 = np.asarray(fh[key]["matches0"][()], np.int64)
-            s0 = (np.asarray(fh[key]["matching_scores0"][()], np.float32) if "matching_scores0" in fh[key]
+            first, second = (a, b) if key == forward else (b, a)
+            where = f"{path}: pair {shorten(repr(first))} {shorten(repr(second))}"
+            raw = np.asarray(fh[key]["matches0"][()])
+            if raw.ndim != 1 or not np.issubdtype(raw.dtype, np.integer):
+                raise HlocFileError(f"{where}: matches0 of shape {raw.shape} ({raw.dtype}); expected (N,) integers")
+            m0 = raw.astype(np.int64)
+            s0 = (np.asarray(fh[key]["matching_scores0"][()], np.float32).reshape(-1) if "matching_scores0" in fh[key]
                   else np.ones(len(m0), np.float32))
+            if len(s0) != len(m0) or not np.isfinite(s0).all():
+                raise HlocFileError(f"{where}: {len(s0)} matching scores for {len(m0)} entries of matches0, or some "
+                                    "are nan or inf")
+            if sizes is not None and first in sizes and second in sizes:
+                if len(m0) != sizes[first]:
+                    raise HlocFileError(f"{where}: matches0 has {len(m0)} entries for the {sizes[first]} keypoints of "
+                                        f"{shorten(repr(first))}")
+                bad = (m0 < -1) | (m0 >= sizes[second])
+                if bad.any():
+                    raise HlocFileError(f"{where}: match index {int(m0[bad][0])} is out of range for the "
+                                        f"{sizes[second]} keypoints of {shorten(repr(second))}")
             i = np.flatnonzero(m0 >= 0)
             idx = np.stack([i, m0[i]], axis=1)
             out[(a, b)] = (idx if key == forward else idx[:, ::-1].copy(), s0[i])

@@ -68,6 +68,13 @@ class MatchesWriter:
         self.path = Path(path)
         self.partial = self.path.with_name(self.path.name + ".partial")
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        for planted in (self.path, self.partial):  # HDF5 would write through a link: a link here is removed
+            if planted.is_symlink() or (planted.exists() and not planted.is_file()):
+                logger.warning("%s is not a file this project wrote (a link, a folder or a device): removed", planted)
+                if planted.is_dir() and not planted.is_symlink():
+                    shutil.rmtree(planted)
+                else:
+                    planted.unlink()  # a link itself, never what it names
         if self.path.exists():
             if _signature_of(self.path) == signature:
                 os.replace(self.path, self.partial)

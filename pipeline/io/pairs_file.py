@@ -13,8 +13,10 @@ from pathlib import Path
 from urllib.parse import quote, unquote
 
 from pipeline.atomic import write_text_atomic
+from pipeline.io.limits import MAX_LIST_BYTES, read_text, shorten
 
 Pair = tuple[str, str]
+MAX_NAME_CHARS = 4096  # an image name (a path, for hloc's lists) longer than this names no file (PATH_MAX)
 
 
 def exhaustive_pairs(names: list[str]) -> list[Pair]:
@@ -38,13 +40,17 @@ def write_pairs(path: str | Path, pairs: list[Pair]) -> None:
 
 
 def read_pairs(path: str | Path) -> list[Pair]:
-    """Read a pairs file; a malformed line is an error naming the file and line."""
+    """Read a pairs file (at most MAX_LIST_BYTES, a regular file); a malformed line is a ValueError naming the
+    file and line (a line with a name over MAX_NAME_CHARS characters is malformed)."""
     pairs = []
-    for lineno, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+    for lineno, line in enumerate(read_text(path, MAX_LIST_BYTES, "pairs list").splitlines(), start=1):
         if not line.strip():
             continue
         parts = line.split()
         if len(parts) != 2:
-            raise ValueError(f"{path}:{lineno}: expected 'name0 name1' (names percent-encoded), got {line!r}")
+            raise ValueError(f"{path}:{lineno}: expected 'name0 name1' (names percent-encoded), got {shorten(repr(line))}")
+        if max(len(p) for p in parts) > MAX_NAME_CHARS:
+            raise ValueError(f"{path}:{lineno}: a name of {max(len(p) for p in parts)} characters (at most "
+                             f"{MAX_NAME_CHARS}): {shorten(repr(line))}")
         pairs.append((unquote(parts[0]), unquote(parts[1])))
     return pairs

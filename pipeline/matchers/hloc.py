@@ -59,7 +59,8 @@ class HlocMatcher:
         if unread:  # once per image, found or not
             self._keypoints.update(read_features(self.features, unread))
             self._read.update(unread)
-        pairs = read_pair_matches(self.matches, [(a, b)])
+        sizes = {n: len(self._keypoints[n][0]) for n in (a, b) if n in self._keypoints}
+        pairs = read_pair_matches(self.matches, [(a, b)], sizes)
         if (a, b) not in pairs or a not in self._keypoints or b not in self._keypoints:
             return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),
                     "confidence": np.zeros(0, np.float32)}

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from pipeline.cache import stage_key
 from pipeline.config import ConfigError
+from pipeline.failures import InputError
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import Matcher
 
@@ -24,7 +25,7 @@ def topicfm_source(topicfm_conf: dict) -> str | None:
     return "random" if topicfm_conf["random_init"] else None
 
 
-class WeightsError(ValueError):
+class WeightsError(InputError):
     """A TopicFM weights file that exists but cannot be used; the message names the file and the problem."""
 
 

@@ -1,7 +1,8 @@
 """Reading IMC label, threshold and submission CSVs, with errors that name file, line and column.
 
 Image matching rule (``image_key``): within its scene an image is identified by its path with
-backslashes turned into '/', and any leading ``train/`` or ``test/``, ``<dataset>/``,
+backslashes turned into '/' and normalised to Unicode NFC (a name with accents matches however the
+file that holds it spells them), and any leading ``train/`` or ``test/``, ``<dataset>/``,
 ``<scene>/`` and ``images/`` components removed, in that order. So
 ``test/strecha/fountain-P11/images/0000.jpg``, ``strecha/fountain-P11/images/0000.jpg`` and
 ``0000.jpg`` are the same image of strecha/fountain-P11. For IMC2025 (``scene=None``: the
@@ -13,11 +14,15 @@ from __future__ import annotations
 import csv
 import io
 import os
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from pipeline.failures import InputError
+from pipeline.io.limits import MAX_TABLE_BYTES, read_bytes
 
 IMAGE_COLUMNS = ("image_path", "image_name", "image")
 """Accepted image columns: IMC2023/2024 submissions, IMC2024 labels, IMC2025."""
@@ -26,7 +31,7 @@ SPLITS = ("train", "test")
 TableSource = str | os.PathLike | pd.DataFrame
 
 
-class TableError(ValueError):
+class TableError(InputError):
     """A label, threshold or submission table is unusable; the message says where and why."""
 
 
@@ -76,7 +81,9 @@ def _read_text(path: Path, what: str) -> str:
     if not path.is_file():
         raise TableError(f"{what} file {path} is not a regular file")
     try:
-        data = path.read_bytes()
+        data = read_bytes(path, MAX_TABLE_BYTES, f"{what} file")
+    except InputError as exc:
+        raise TableError(str(exc)) from None
     except OSError as exc:
         raise TableError(f"{path}: cannot be read ({_one_line(exc.strerror or exc)})") from exc
     try:
@@ -99,6 +106,7 @@ def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.nda
     """
     if isinstance(source, pd.DataFrame):
         frame = source.astype(str).reset_index(drop=True)
+        frame = frame.map(lambda c: c if c.isascii() else unicodedata.normalize("NFC", c))
         frame.columns = [str(c).strip() for c in frame.columns]
         return frame, f"<{what} DataFrame>", np.arange(len(frame)) + 2
     path = Path(source)
@@ -125,7 +133,8 @@ def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.nda
             if len(record) != len(header):
                 raise TableError(f"{name}, line {line}: {len(record)} field(s) but the header (line {header_line}) has "
                                  f"{len(header)} ({', '.join(map(repr, header))})")
-            rows.append(record)
+            # Names compared in NFC: labels and submissions written on systems that spell accents otherwise
+            rows.append([c if c.isascii() else unicodedata.normalize("NFC", c) for c in record])
             lines.append(line)
     except csv.Error as exc:
         raise TableError(f"{name}, line {reader.line_num}: not a readable CSV file ({_one_line(exc)})") from exc

@@ -29,6 +29,7 @@ from pipeline.pairs.prematch import prematch_pairs
 from pipeline.pairs.retrieval import retrieval_pairs
 from pipeline.pairs.similarity import pairs_from_similarity
 from pipeline.pairs.topics import topic_pairs, topicfm_available
+from pipeline.paths import check_output
 
 logger = logging.getLogger(__name__)
 
@@ -138,11 +139,9 @@ def cli(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     if not args.images.is_dir():
         parser.error(f"{args.images}: not a folder of images")
-    try:
-        config = load_config(args.config, args.overrides)
-    except ConfigError as exc:
-        logger.error("%s", exc)
-        return 2
+    # errors below: one line and the exit code (pipeline.cli.run_command)
+    config = load_config(args.config, args.overrides)
+    check_output(args.out, "--out", reads=[args.images])
     names = [p.name for p in list_images(args.images)]
     if len(names) < 2:
         parser.error(f"{args.images}: {len(names)} image(s); at least 2 are needed to make pairs")

@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pipeline.paths import check_claim, claim
 from pipeline.synth.files import make_scene
 from pipeline.synth.imc2025 import make_imc2025
 from pipeline.synth.render import TEXTURE_STYLES
+
+KIND = "synth"  # the marker's kind in the folders this command writes (pipeline.paths.claim)
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -87,6 +90,8 @@ def cli(argv: list[str]) -> int:
         parser.error("--gap, --principal-offset, --focal-scale and --layout are for one scene, not with --imc2025")
     if not 0.0 <= args.gap < 360.0:  # also rejects nan
         parser.error(f"--gap must be in [0, 360) degrees, got {args.gap}")
+    check_claim(args.out, KIND, "--out")  # never over files this command did not write (one line, exit 2)
+    claim(args.out, KIND)
     if args.imc2025:
         make_imc2025(args.out, n_scenes=args.scenes, n_distractors=args.distractors,
                      images_per_scene=8 if args.images is None else args.images, seed=args.seed,
