@@ -35,8 +35,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from pipeline.config import load_config  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.runner import run  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
+from pipeline.run.runner import run  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 
 logger = logging.getLogger("bench_ablation")

@@ -35,10 +35,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from pipeline.atomic import write_csv_atomic  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.hardware import describe  # noqa: E402
-from pipeline.images import list_images  # noqa: E402
+from pipeline.infra.hardware import describe  # noqa: E402
+from pipeline.io.atomic import write_csv_atomic  # noqa: E402
+from pipeline.io.images import list_images  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
 from pipeline.metrics.imc2025 import OUTLIERS  # noqa: E402
 from pipeline.synth.imc2025 import IMC2025_LABEL_COLUMNS, IMC2025_THRESHOLD_COLUMNS, NAN_ROTATION, NAN_TRANSLATION  # noqa: E402
 

@@ -6,7 +6,7 @@ the two-view pair sets (``../shared/data/pairs/*/images``) are copied into one I
 nothing); labels come from ``train_labels.csv`` (distractors: ``outliers``, nan poses) and thresholds
 from the ``thresholds`` column of ``train_thresholds.csv``. Then, in one invocation:
 
-* ``ours-whole``: :func:`pipeline.runner.run` with ``imc2025.split_components=false`` (the dataset
+* ``ours-whole``: :func:`pipeline.run.runner.run` with ``imc2025.split_components=false`` (the dataset
   mapped as one scene, each model a cluster);
 * ``ours-split``: the same with ``imc2025.split_components=true`` (the default) in a copy of ``ours-whole``'s
   work folder, so the dataset's stages up to verification are reused (its time is the extra cost);
@@ -16,7 +16,7 @@ from the ``thresholds`` column of ``train_thresholds.csv``. Then, in one invocat
   cluster, every image of it kept; poses from mapping each component (the largest model of the
   ``ours-split`` component run; images it does not register are nan). No SfM decides the clusters.
 
-Each submission is scored with ``pipeline.evaluate.evaluate(metric="imc2025")``.
+Each submission is scored with ``pipeline.metrics.evaluate.evaluate(metric="imc2025")``.
 
     python bench/bench_imc2025.py --json bench_imc2025.json
 """
@@ -41,16 +41,16 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from pipeline.atomic import write_csv_atomic  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
-from pipeline.images import list_images  # noqa: E402
 from pipeline.imc2025 import OUTLIERS, detect_imc2025  # noqa: E402
 from pipeline.imc2025.picture import draw_dataset_graph  # noqa: E402
-from pipeline.imc2025.run import verified_components  # noqa: E402
 from pipeline.imc2025.submission import Assigned, write_imc2025_submission  # noqa: E402
-from pipeline.mapping import load_models, poses_by_name  # noqa: E402
-from pipeline.runner import run  # noqa: E402
+from pipeline.io.atomic import write_csv_atomic  # noqa: E402
+from pipeline.io.images import list_images  # noqa: E402
+from pipeline.io.models import load_models, poses_by_name  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
+from pipeline.run.datasets import verified_components  # noqa: E402
+from pipeline.run.runner import run  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 from pipeline.synth.imc2025 import IMC2025_LABEL_COLUMNS, IMC2025_THRESHOLD_COLUMNS, NAN_ROTATION, NAN_TRANSLATION  # noqa: E402
 

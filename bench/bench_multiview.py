@@ -2,7 +2,7 @@
 
 For every scene of an IMC2023-layout ``train`` folder, in one invocation:
 
-* ``ours-sift``: ``pipeline.reconstruct.run`` with ``configs/default.yaml`` and ``matcher.name=sift``
+* ``ours-sift``: ``pipeline.run.scene.run`` with ``configs/default.yaml`` and ``matcher.name=sift``
   (RootSIFT, longest side 1600 px, 8000 keypoints, ratio 0.85 + mutual NN, our MAGSAC verification
   and pycolmap incremental mapping as configured there).
 * ``ours-topicfm``: the same with ``matcher.name=topicfm`` when ``--topicfm-weights`` names an
@@ -14,7 +14,7 @@ For every scene of an IMC2023-layout ``train`` folder, in one invocation:
   defaults except ``min_model_size=3``, a fixed ``random_seed`` and ``num_threads``. Its largest model
   becomes an IMC submission (unregistered images: R = identity, t = 0).
 
-Each method's submission is scored with ``pipeline.evaluate.evaluate`` (IMC2023 and IMC2024 mAA,
+Each method's submission is scored with ``pipeline.metrics.evaluate.evaluate`` (IMC2023 and IMC2024 mAA,
 ``allow_missing=True``). Markdown tables go to stdout, everything to ``--json``.
 
     python bench/bench_multiview.py --json bench/results_multiview.json
@@ -41,11 +41,11 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from pipeline.config import load_config  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.io.models import best_model, poses_by_name  # noqa: E402
 from pipeline.layout import SceneInput, detect_layout  # noqa: E402
-from pipeline.mapping import best_model, poses_by_name  # noqa: E402
-from pipeline.reconstruct import STAGES  # noqa: E402
-from pipeline.submission import Pose, write_submission  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
+from pipeline.outputs.submission import Pose, write_submission  # noqa: E402
+from pipeline.run.scene import STAGES  # noqa: E402
 
 logger = logging.getLogger("bench_multiview")
 
@@ -150,7 +150,7 @@ def run_colmap(layout, work: Path, seed: int, num_threads: int,
 def run_ours(method: str, root: Path, layout, scenes: list[str] | None, out: Path, work: Path,
              config_path: Path, overrides: list[str]) -> tuple[list[MethodResult], dict]:
     """Our pipeline over every scene (one ``run`` call); one result per scene, and the config used."""
-    from pipeline.runner import run
+    from pipeline.run.runner import run
 
     config = load_config(str(config_path), overrides)
     t0 = time.perf_counter()

@@ -24,10 +24,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from pipeline.config import load_config  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io.verified_h5 import read_verified  # noqa: E402
-from pipeline.pairs import select_pairs  # noqa: E402
-from pipeline.runner import run  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
+from pipeline.pairing import select_pairs  # noqa: E402
+from pipeline.run.runner import run  # noqa: E402
 from pipeline.synth import SynthScene, covisible_pairs, make_scene  # noqa: E402
 
 OVERLAPS = (0.1, 0.3, 0.5)
@@ -167,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     logging.getLogger("bench").setLevel(logging.INFO)
-    logging.getLogger("pipeline.pairs").setLevel(logging.INFO)
+    logging.getLogger("pipeline.pairing").setLevel(logging.INFO)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench_pairs_") as tmp_name:
         tmp = Path(tmp_name)

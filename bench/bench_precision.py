@@ -25,7 +25,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline import hardware  # noqa: E402
+from pipeline.infra import hardware  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16", "auto")
 

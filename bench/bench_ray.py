@@ -4,7 +4,7 @@
     python bench/bench_ray.py --images 30 --writer-pairs 500
 
 Runs, on the same pairs (the pipeline's own pair selection) and in this order:
-1. the local executor (``pipeline.match_pairs.run``) with 1 torch / OpenCV thread;
+1. the local executor (``pipeline.stages.matches.run``) with 1 torch / OpenCV thread;
 2. Ray with 1 worker x 1 CPU (the per-pair overhead of Ray against 1.);
 3. Ray with ``--workers`` (2) workers x 1 CPU (the speed-up against 1.).
 Each Ray run starts its actors first (timed separately as "start": ``ray.init`` plus actors up with their
@@ -29,17 +29,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import ray
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline import match_pairs, pairs, ray_matching  # noqa: E402
+from pipeline import pairing as pairs  # noqa: E402
 from pipeline.config import load_config  # noqa: E402
 from pipeline.io.matches_h5 import MatchesWriter, read_matches  # noqa: E402
-from pipeline.io.pairs_file import read_pairs  # noqa: E402
 from pipeline.matchers.provider import MatcherProvider  # noqa: E402
+from pipeline.ray import actors  # noqa: E402
+from pipeline.ray import matching as ray_matching  # noqa: E402
+from pipeline.stages.matches import match_locally  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 
 logger = logging.getLogger("bench_ray")
@@ -61,7 +62,7 @@ def same_matches(path: Path, reference: Path, todo: list[tuple[str, str]]) -> bo
 
 def actor_stats() -> list[dict[str, float]]:
     """The current actors' counters (pairs, images decoded / extracted, CPU seconds), one dict per actor."""
-    return ray.get([a.stats.remote() for a in ray_matching.actors()])
+    return actors.pool_stats()
 
 
 def writer_throughput(tmp: Path, n_pairs: int, n_matches: int) -> tuple[float, float]:
@@ -100,14 +101,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_ray_") as tmp_name:
         tmp = Path(tmp_name)
         scene = make_scene(tmp / "data", n_images=args.images, seed=0)
-        pairs.run(config["pairs"], config["matcher"]["topicfm"], scene.image_dir, scene.names, tmp / "pairs.txt")
-        todo = read_pairs(tmp / "pairs.txt")
+        todo, _ = pairs.select_pairs(scene.image_dir, scene.names, config["pairs"], config["matcher"]["topicfm"])
         matcher = MatcherProvider(config).get()
         logger.info("%d views, %d pairs, matcher %s; load %s", args.images, len(todo), matcher.name, load_before)
 
         rows: list[tuple[str, float, float, float, int, str, int, bool]] = []
         t0, c0 = time.perf_counter(), time.process_time()
-        match_pairs.run(matcher, scene.image_dir, todo, tmp / "local.h5")
+        match_locally(matcher, scene.image_dir, todo, tmp / "local.h5")
         local, local_cpu = time.perf_counter() - t0, time.process_time() - c0
         rows.append(("local, 1 thread", 0.0, local, local_cpu, len(scene.names), "1.00",
                      total_matches(tmp / "local.h5", todo), True))
@@ -139,7 +139,7 @@ def main() -> None:
             logger.info("ray %d: driver CPU %.1f s, actors CPU %s s, pairs per actor %s", workers, driver_cpu,
                         [round(c, 1) for c in actor_cpu], [int(a["pairs"] - b["pairs"]) for a, b in zip(after, before)])
             logger.info("ray %d: start %.1f s, match %.1f s", workers, start, times[workers])
-        ray_matching.shutdown()
+        actors.shutdown()
 
         writer = {m: writer_throughput(tmp, args.writer_pairs, m) for m in args.writer_matches}
     n = len(todo)

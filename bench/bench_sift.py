@@ -2,7 +2,7 @@
 baseline: ``match_descriptors_reference``) against each search of ``match_descriptors``: ``fp32``
 (the same products one block of rows at a time) and ``bf16`` (bf16 candidate search + exact float32
 re-scoring, one torch thread whatever the setting), and which one ``matcher.sift.precision: auto``
-picks on this machine (``pipeline.hardware``). The hardware line comes first: bf16 is fast only
+picks on this machine (``pipeline.infra.hardware``). The hardware line comes first: bf16 is fast only
 where bf16 products are native (AMX, AVX-512 BF16); elsewhere torch emulates them.
 
 Features: RootSIFT (``SiftMatcher.extract``: longest side 1600 px) of strecha/fountain-P11 images
@@ -30,7 +30,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from pipeline import hardware  # noqa: E402
+from pipeline.infra import hardware  # noqa: E402
 from pipeline.matchers.nn_matching import match_descriptors, match_descriptors_reference  # noqa: E402
 from pipeline.matchers.sift import SiftFeatures, SiftMatcher  # noqa: E402
 

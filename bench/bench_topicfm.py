@@ -333,7 +333,7 @@ def main() -> None:
         print(json.dumps(worker(args, args.variants[0], args.sizes[0], args.modes[0], args.devices[0])))
         return
     sys.path.insert(0, str(REPO))
-    from pipeline import hardware
+    from pipeline.infra import hardware
 
     print(f"hardware: {hardware.describe()}")
     print(f"precision: auto picks {' / '.join(hardware.topicfm_precision('auto', 'cpu'))} on the CPU\n")

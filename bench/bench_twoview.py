@@ -34,7 +34,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from pipeline.config import load_config  # noqa: E402
-from pipeline.images import read_image  # noqa: E402
+from pipeline.io.images import read_image  # noqa: E402
 from pipeline.matchers import load_matcher  # noqa: E402
 from pipeline.metrics.tables import read_pairs  # noqa: E402
 from pipeline.metrics.twoview import (  # noqa: E402

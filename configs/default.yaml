@@ -1,48 +1,54 @@
-# Default configuration: every key documented. Override any key from the command line with
+# Default configuration: every key documented, and the one source of the defaults and of what each key may hold.
+# The bracket that opens each key's comment is its type and range, read by pipeline/config.py:
+#   [bool], [text], [int LOW..HIGH], [number LOW..HIGH] (an empty bound: none), [one of a | b], [list of a | b];
+#   a ? after the type allows null; the named bounds are count 10000000, side 32768, iters 100000000,
+#   threads 1024, seed 2147483627 (OpenCV's and pycolmap's 32-bit seeds, less what mapping attempts add)
+#   and week 604800 (seconds).
+# Override any key from the command line with
 #   python -m pipeline reconstruct ... --set section.key=value
 # Another config file can start from this one and change a few keys (see fast_cpu.yaml, kaggle.yaml).
 
 pairs:
   # Strategies, combined by union: exhaustive | retrieval | prematch | topics | file.
-  strategies: [retrieval]
-  file: null               # strategy file: a pairs list ("name0 name1" per line, e.g. hloc's pairs.txt)
+  strategies: [retrieval]  # [list of exhaustive | retrieval | prematch | topics | file]
+  file: null               # [text?] strategy file: a pairs list ("name0 name1" per line, e.g. hloc's pairs.txt)
   # Below this many images every pair is matched (exhaustive), whatever `strategies` says.
-  exhaustive_below: 20
+  exhaustive_below: 20  # [int 0..count]
   retrieval:
     # Global VLAD descriptor over RootSIFT (vocabulary learned on the scene itself, no weights).
-    top_k: 20              # most similar images kept per image
-    min_similarity: -1.0   # top_k partners below this cosine similarity are dropped (-1: off)...
-    max_extra: 0           # ...and up to this many more per image above it are added (0: none)
-    min_pairs_per_image: 5 # every image keeps at least this many partners, whatever the threshold
-    vocabulary_size: 32    # VLAD clusters (seeded k-means on the scene's own descriptors)
-    max_size: 640          # longest side at which retrieval features are computed
-    max_keypoints: 1500
-    query_expansion: 6     # average query expansion with this many nearest neighbours (0: off; at most (N-1)/4)
-    connect: true          # join the pair graph's components by their most similar pair (one scene per folder;
+    top_k: 20              # [int 1..count] most similar images kept per image
+    min_similarity: -1.0   # [number -1..1] top_k partners below this cosine similarity are dropped (-1: off)...
+    max_extra: 0           # [int 0..count] ...and up to this many more per image above it are added (0: none)
+    min_pairs_per_image: 5 # [int 0..count] every image keeps at least this many partners, whatever the threshold
+    vocabulary_size: 32    # [int 1..4096] VLAD clusters (seeded k-means on the scene's own descriptors)
+    max_size: 640          # [int 32..side] longest side at which retrieval features are computed
+    max_keypoints: 1500  # [int 1..count]
+    query_expansion: 6     # [int 0..count] average query expansion with this many nearest neighbours (0: off; at most (N-1)/4)
+    connect: true          # [bool] join the pair graph's components by their most similar pair (one scene per folder;
                            # IMC2025 runs set it false: a mixed folder must not be forced into one graph)
   prematch:
     # Fast low-resolution SIFT on every pair; keeps pairs with enough MAGSAC inliers (cost ~N^2).
-    max_size: 480
-    max_keypoints: 1000
-    min_inliers: 30
-    threshold_px: 1.5      # MAGSAC threshold in pixels of the downscaled image
-    max_iters: 1000
+    max_size: 480  # [int 32..side]
+    max_keypoints: 1000  # [int 1..count]
+    min_inliers: 30  # [int 8..count]
+    threshold_px: 1.5      # [number 1e-06..] MAGSAC threshold in pixels of the downscaled image
+    max_iters: 1000  # [int 1..iters]
   topics:
     # TopicFM image-level topic covisibility sum_k theta_A[k] * theta_B[k] (needs matcher.topicfm.weights;
     # skipped with a warning without them).
-    top_k: 10              # pairs kept per image
+    top_k: 10              # [int 1..count] pairs kept per image
 
 matcher:
   # topicfm (needs weights) or sift. When topicfm's weights are missing the run falls back to
   # SIFT with one loud warning, recorded in the run summary.
-  name: topicfm
+  name: topicfm  # [one of topicfm | sift | hloc]
   topicfm:
-    weights: weights/topicfm_fast.ckpt   # released checkpoint (topicfm_fast.ckpt / topicfm_plus.ckpt)
-    variant: fast                        # fast | plus (must agree with the checkpoint)
-    max_size: 1472                       # longest side fed to the network (the paper's IMC setting)
-    match_threshold: 0.25                # coarse dual-softmax confidence threshold (the authors' test setting)
-    device: auto                         # auto | cpu | cuda
-    precision: auto                      # auto | fp32 | fp16 | bf16 (pipeline/hardware.py decides auto, logged once):
+    weights: weights/topicfm_fast.ckpt   # [text?] released checkpoint (topicfm_fast.ckpt / topicfm_plus.ckpt)
+    variant: fast                        # [one of fast | plus] must agree with the checkpoint
+    max_size: 1472                       # [int? 16..side] longest side fed to the network (the paper's IMC setting)
+    match_threshold: 0.25                # [number 0..1] coarse dual-softmax confidence threshold (the authors' test setting)
+    device: auto                         # [one of auto | cpu | cuda]
+    precision: auto                      # [one of auto | fp32 | fp16 | bf16] pipeline/infra/hardware.py decides auto (logged once):
                                          # on CUDA fp16 where the GPU has tensor cores (T4, A100, H100), else
                                          # whichever of fp16 / fp32 it measures faster (P100); on a CPU bf16 where
                                          # bf16 products are native (AMX / AVX-512 BF16), else fp32. bf16 agrees
@@ -51,29 +57,29 @@ matcher:
                                          # keypoints moved by median 0.02 / 0.01 px) for ~1.8x less CPU time on
                                          # AMX. fp16 on a CPU, bf16 on a GPU before compute capability 8.0, or bf16
                                          # where torch cannot run it: one clear error before any work
-    random_init: false                   # with weights: null, random published-width weights (benchmarks only)
-    chunk_size: 1024                     # rows per chunk of the memory-bounded coarse matching (same matches)
-    allow_pickle: false                  # accept checkpoints that also pickle Python objects; unpickling runs
+    random_init: false                   # [bool] with weights: null, random published-width weights (benchmarks only)
+    chunk_size: 1024                     # [int 1..count] rows per chunk of the memory-bounded coarse matching (same matches)
+    allow_pickle: false                  # [bool] accept checkpoints that also pickle Python objects; unpickling runs
                                          # code from the file, so only for checkpoints you trust
   hloc:                     # matcher.name: hloc reads keypoints and matches another tool wrote (pipeline/matchers/hloc.py)
-    features: null          # hloc's features.h5 (keypoints per image)
-    matches: null           # hloc's matches.h5 (matches0 per pair)
+    features: null          # [text?] hloc's features.h5 (keypoints per image)
+    matches: null           # [text?] hloc's matches.h5 (matches0 per pair)
   sift:
-    max_size: 1600          # images are downscaled so the longest side is at most this
-    max_keypoints: 8000
-    root_sift: true         # RootSIFT descriptors (L1-normalise, sqrt)
-    upright: false          # descriptors along the image's x axis instead of each keypoint's orientation (COLMAP's
+    max_size: 1600          # [int? 32..side] images are downscaled so the longest side is at most this
+    max_keypoints: 8000  # [int 1..count]
+    root_sift: true         # [bool] RootSIFT descriptors (L1-normalise, sqrt)
+    upright: false          # [bool] descriptors along the image's x axis instead of each keypoint's orientation (COLMAP's
                             # upright option): not rotation invariant, so turned images are matched upright (orientation)
-    ratio: 0.85             # Lowe ratio test threshold
-    mutual: true            # keep only mutual nearest neighbours
-    precision: auto         # auto | fp32 | bf16: the descriptor search; every choice gives the same matches, only
+    ratio: 0.85             # [number 1e-06..1] Lowe ratio test threshold
+    mutual: true            # [bool] keep only mutual nearest neighbours
+    precision: auto         # [one of auto | fp32 | bf16] the descriptor search; every choice gives the same matches, only
                             # the time differs. auto: bf16 where bf16 products are native and faster (AMX; AVX-512
-                            # BF16 measured once per process), else fp32 (pipeline/hardware.py; logged once)
-    device: auto            # auto | cpu | cuda: where descriptor products run (auto: CUDA when present; extraction
+                            # BF16 measured once per process), else fp32 (pipeline/infra/hardware.py; logged once)
+    device: auto            # [one of auto | cpu | cuda] where descriptor products run (auto: CUDA when present; extraction
                             # is OpenCV on the CPU either way)
-    clahe: 0.0              # contrast-limited histogram equalisation (8x8 tiles) before detection, with this clip
+    clahe: 0.0              # [number 0..40] contrast-limited histogram equalisation (8x8 tiles) before detection, with this clip
                             # limit (0: off): faint texture on dark, low-contrast objects gets keypoints and matches
-    contrast_threshold: 0.0025  # OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
+    contrast_threshold: 0.0025  # [number 0..] OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
                                 # so where an image has that many above 0.02 (COLMAP's default peak threshold)
                                 # nothing changes; low-texture images get weaker ones instead of none
 
@@ -81,105 +87,105 @@ orientation:
   # Images stored turned by 90/180/270 degrees (a camera held sideways, EXIF ignored) are found from SIFT matches
   # (each keypoint's orientation; pipeline/orientation.py) and matched upright by matchers that are not rotation
   # invariant (TopicFM); keypoints, COLMAP and the poses stay in the stored image frame. SIFT needs none of it.
-  detect: true
-  max_size: 640           # longest side of the low-resolution SIFT used to find the turns
-  max_keypoints: 2000
-  threshold_px: 1.5       # MAGSAC threshold in pixels of that resolution
-  min_inliers: 20         # a pair says how its images are turned when it has this many verified matches...
-  min_agreement: 0.7      # ...and this share of them agree on one quarter turn
+  detect: true  # [bool]
+  max_size: 640           # [int 32..side] longest side of the low-resolution SIFT used to find the turns
+  max_keypoints: 2000  # [int 1..count]
+  threshold_px: 1.5       # [number 1e-06..] MAGSAC threshold in pixels of that resolution
+  min_inliers: 20         # [int 8..count] a pair says how its images are turned when it has this many verified matches...
+  min_agreement: 0.7      # [number 0.25..1] ...and this share of them agree on one quarter turn
 
 keypoints:
   # Detector-free (TopicFM) per-pair matches are merged into one keypoint set per image so tracks
   # form across pairs: each image's match positions are snapped to a grid of `cell_px` pixels
   # (original image pixels), and each occupied cell keeps its best-scored position. SIFT keypoints
   # are shared across pairs already and are not snapped (the matches file says which).
-  cell_px: 1.0
+  cell_px: 1.0  # [number 1e-06..]
 
 verification:
   # Fundamental matrix per pair with OpenCV USAC_MAGSAC on the merged keypoints.
-  threshold_px: 1.0       # MAGSAC threshold in pixels of the original image (or see scale_threshold)
-  scale_threshold: false  # true: threshold_px is in pixels of the matcher's working resolution (max_size)
-  confidence: 0.9999
-  max_iters: 10000
-  min_inliers: 15         # pairs with fewer inliers are dropped
+  threshold_px: 1.0       # [number 1e-06..] MAGSAC threshold in pixels of the original image (or see scale_threshold)
+  scale_threshold: false  # [bool] true: threshold_px is in pixels of the matcher's working resolution (max_size)
+  confidence: 0.9999  # [number 0..1]
+  max_iters: 10000  # [int 1..iters]
+  min_inliers: 15         # [int 8..count] pairs with fewer inliers are dropped
 
 cameras:
-  model: SIMPLE_RADIAL
+  model: SIMPLE_RADIAL  # [one of SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV]
   # Which images share one camera (intrinsics refined jointly): auto | per_size | per_image.
   # auto: images with the same EXIF make/model/focal and size share one; images without EXIF share by
   # size when they come in at most 2 sizes (one capture), else every image has its own (a mixed folder).
-  mode: auto
+  mode: auto  # [one of auto | per_size | per_image]
   # When cameras are shared, also map with per-image cameras and keep that model when it registers more
   # images, or as many while the grouped mean reprojection error is above fallback_error_ratio x its own
   # (cameras wrongly shared, e.g. two lenses of one image size without EXIF). Costs one more mapping.
-  fallback_per_image: true
-  fallback_error_ratio: 1.5
-  focal_prior: 1.2          # without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
+  fallback_per_image: true  # [bool]
+  fallback_error_ratio: 1.5  # [number 1..]
+  focal_prior: 1.2          # [number 0.001..] without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
 
 mapping:
-  method: incremental       # incremental (pycolmap.incremental_mapping) | global (pycolmap.global_mapping)
-  min_model_size: 3
-  multiple_models: true
-  num_threads: 1            # 1: byte-identical reruns (COLMAP's multi-threaded bundle adjustment differs by ~1e-15)
-  min_num_matches: 15
-  init_min_num_inliers: 50  # mapper's minimum inliers for the initial pair
-  abs_pose_min_num_inliers: 20
-  attempts: 1               # incremental mappings with seeds run.seed, run.seed+1, ...: the best is kept
-  merge_models: true        # merge every two models that align (shared images / verified matches): re-triangulate, BA
+  method: incremental       # [one of incremental | global] incremental (pycolmap.incremental_mapping) | global (pycolmap.global_mapping)
+  min_model_size: 3  # [int 2..count]
+  multiple_models: true  # [bool]
+  num_threads: 1            # [int -1..threads] 1: byte-identical reruns (COLMAP's multi-threaded bundle adjustment differs by ~1e-15)
+  min_num_matches: 15  # [int 1..count]
+  init_min_num_inliers: 50  # [int 1..count] mapper's minimum inliers for the initial pair
+  abs_pose_min_num_inliers: 20  # [int 1..count]
+  attempts: 1               # [int 1..20] incremental mappings with seeds run.seed, run.seed+1, ...: the best is kept
+  merge_models: true        # [bool] merge every two models that align (shared images / verified matches): re-triangulate, BA
   merge:
-    min_inliers: 12         # correspondences agreeing with the similarity, and tracks spanning both parts, for a merge
-    max_relative_error: 0.05  # alignment error allowed, as a share of the point's depth
-  relaxed_pass: true        # then register leftover images into the best model with the relaxed thresholds below: it puts
+    min_inliers: 12         # [int 3..count] correspondences agreeing with the similarity, and tracks spanning both parts, for a merge
+    max_relative_error: 0.05  # [number 0.0001..1] alignment error allowed, as a share of the point's depth
+  relaxed_pass: true        # [bool] then register leftover images into the best model with the relaxed thresholds below: it puts
                             # the rendered 16-view turntable rings, which the mapper leaves in pieces, in one model
                             # (bench/README.md, bench_fragments.py). It also registers images through links the merge
                             # rejects (tests/test_mapping_robust.py), so the IMC2025 profile turns it off
   relaxed:                  # (this also merges models that connect to the best one; every verified pair is used)
-    abs_pose_min_num_inliers: 10
-    abs_pose_min_inlier_ratio: 0.1
-    abs_pose_max_error: 16.0
-    max_reg_trials: 6
-  final_ba: true            # then one more global bundle adjustment of the best model
+    abs_pose_min_num_inliers: 10  # [int 3..count]
+    abs_pose_min_inlier_ratio: 0.1  # [number 0..1]
+    abs_pose_max_error: 16.0  # [number 0.1..]
+    max_reg_trials: 6  # [int 1..1000]
+  final_ba: true            # [bool] then one more global bundle adjustment of the best model
   principal_point:          # principal points: centre (COLMAP's default: every one stays at the image centre) |
-    mode: where_determined  # where_determined (last, per model, each shared camera's is refined where the model
+    mode: where_determined  # [one of centre | where_determined | always] where_determined (last, per model, each shared camera's is refined where the model
                             # determines it, pipeline/principal_point.py; the others keep the centre) | always (the
                             # mapper and every bundle adjustment refine all of them: COLMAP's ba_refine_principal_point)
-    max_sigma: 0.005        # refined only if its BA-covariance 1-sigma (1 px keypoint noise, worst direction) is
+    max_sigma: 0.005        # [number 0..1] refined only if its BA-covariance 1-sigma (1 px keypoint noise, worst direction) is
                             # at most this share of the longest side (dev: Strecha 0.09%, templeSparseRing 2.75%)
-    min_images: 3           # cameras shared by fewer registered images keep the centre
+    min_images: 3           # [int 2..count] cameras shared by fewer registered images keep the centre
 
 imc2025:
   # IMC2025 flat folders (DIR/{train,test}/<dataset>/*, scenes and outlier images mixed): each dataset is
   # reconstructed as one scene with configs/profiles/imc2025.yaml laid over this config (several models kept,
   # pairs.retrieval.connect false); every model is a cluster (an image in several models goes to the largest),
   # the other images are outliers.
-  min_cluster_size: 3       # clusters with fewer images are written as outliers
-  split_components: true    # map each connected component of the verified pair graph (pairs with at least
+  min_cluster_size: 3       # [int 1..count] clusters with fewer images are written as outliers
+  split_components: true    # [bool] map each connected component of the verified pair graph (pairs with at least
                             # mapping.min_num_matches inliers) on its own, so no weak link joins two places, with
                             # camera grouping and the normal pair selection per component (exhaustive below
                             # pairs.exhaustive_below; dev mix: 100 vs 93.3, 4-11% more time)
 
 run:
-  seed: 0
-  colmap_log_level: 2     # pycolmap's glog level: 0 info, 1 warnings, 2 errors only
-  colmap_timeout_s: 3600  # every COLMAP call (database writing, each mapping) runs in a child process that is stopped
+  seed: 0  # [int 0..seed]
+  colmap_log_level: 2     # [int 0..3] pycolmap's glog level: 0 info, 1 warnings, 2 errors only
+  colmap_timeout_s: 3600  # [number? 1..week] every COLMAP call (database writing, each mapping) runs in a child process that is stopped
                           # past this many seconds (null: no limit); incremental mapping is also asked to finish by
                           # half of it, returning the models it has (the scene is then redone by the next run)
-  executor: local         # pair matching: local (this process) | ray (Ray actors; see bench/README_ray.md)
+  executor: local         # [one of local | ray] pair matching: local (this process) | ray (Ray actors; see bench/README_ray.md)
   ray:                    # used with executor: ray
-    address: null         # null: start a local Ray instance sized to this machine; else join it (e.g. "auto", "HOST:6379")
-    num_workers: 2        # matcher actors, each holding its own loaded matcher (one per GPU for TopicFM)
-    gpus_per_worker: 0.0  # GPUs reserved per actor (1.0: one GPU each; 0: CPU matching)
-    cpus_per_worker: 1.0  # CPUs reserved per actor; also its torch/OpenCV thread count (at least 1)
-    parallel_scenes: false  # with several scenes: the stages after matching run as Ray tasks, one scene each
-    ship_images: false    # true: the driver reads each image once and sends it to the actors (no shared storage)
-    chunk_pairs: 16       # consecutive pairs an actor takes at a time (they share images: fewer decodes)
-    inflight_per_worker: 4  # calls queued per actor
-    max_restarts: 3       # a dead actor is replaced at most this many times per worker
-    start_timeout_s: 600  # the actors must be up by then
-    stall_timeout_s: 3600 # no pair coming back for this long is an error
+    address: null         # [text?] null: start a local Ray instance sized to this machine; else join it (e.g. "auto", "HOST:6379")
+    num_workers: 2        # [int 1..threads] matcher actors, each holding its own loaded matcher (one per GPU for TopicFM)
+    gpus_per_worker: 0.0  # [number 0..] GPUs reserved per actor (1.0: one GPU each; 0: CPU matching)
+    cpus_per_worker: 1.0  # [number 0..] CPUs reserved per actor; also its torch/OpenCV thread count (at least 1)
+    parallel_scenes: false  # [bool] with several scenes: the stages after matching run as Ray tasks, one scene each
+    ship_images: false    # [bool] true: the driver reads each image once and sends it to the actors (no shared storage)
+    chunk_pairs: 16       # [int 1..count] consecutive pairs an actor takes at a time (they share images: fewer decodes)
+    inflight_per_worker: 4  # [int 1..threads] calls queued per actor
+    max_restarts: 3       # [int 0..1000] a dead actor is replaced at most this many times per worker
+    start_timeout_s: 600  # [number 1..week] the actors must be up by then
+    stall_timeout_s: 3600 # [number 1..week] no pair coming back for this long is an error
 
 fmatrix:
   # IMC2022 (python -m pipeline fmatrix): one F per test.csv pair, estimated on the raw matches.
-  threshold_px: 0.15        # the TopicFM paper's MAGSAC threshold for IMC2022
-  confidence: 0.9999
-  max_iters: 20000
+  threshold_px: 0.15        # [number 1e-06..] the TopicFM paper's MAGSAC threshold for IMC2022
+  confidence: 0.9999  # [number 0..1]
+  max_iters: 20000  # [int 1..iters]

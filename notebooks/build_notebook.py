@@ -89,7 +89,7 @@ elif REPO:
     sys.path.insert(0, str(Path(REPO).resolve()))
 
 import pipeline
-from pipeline import hardware
+from pipeline.infra import hardware
 from pipeline.topicfm.discovery import discover
 
 print("pipeline from", pipeline.__file__)
@@ -104,14 +104,14 @@ SETUP = '''\
 import pycolmap
 from IPython.display import Image, Markdown, display
 
-from pipeline.budget import TimeBudget, budget_seconds
 from pipeline.cli import setup_logging
 from pipeline.config import load_config
 from pipeline.imc2025.picture import draw_dataset_graph
-from pipeline.mapping import load_models
+from pipeline.io.models import load_models
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.runner import plan_run, run
-from pipeline.visualize import plot_cameras, plot_model_3d, preview_pair
+from pipeline.outputs.visualize import plot_cameras, plot_model_3d, preview_pair
+from pipeline.run.budget import TimeBudget, budget_seconds
+from pipeline.run.runner import plan_run, run
 
 setup_logging()
 BUDGET_SECONDS = budget_seconds(BUDGET_HOURS, "PIPELINE_BUDGET_HOURS")  # nan, inf, 0 or text: one clear error here
@@ -167,7 +167,7 @@ else:
 TOPICS = '''\
 # TopicFM's covisible topics on the same pair: only when TopicFM is used (not after a SIFT fallback).
 if demo_pair is not None and matchers.name == "topicfm":
-    from pipeline.images import read_image
+    from pipeline.io.images import read_image
     from pipeline.topicfm.topic_picture import save_topic_picture
 
     image0, image1 = (read_image(demo.image_dir / name) for name in demo_pair)

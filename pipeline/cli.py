@@ -13,12 +13,13 @@ import sys
 from collections.abc import Callable
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "reconstruct": ("pipeline.reconstruct_cli", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
-    "fmatrix": ("pipeline.fmatrix", "IMC2022: one fundamental matrix per test.csv pair"),
-    "synth": ("pipeline.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
-    "evaluate": ("pipeline.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),
-    "pairs": ("pipeline.pairs", "select image pairs for one folder of images (exhaustive / retrieval / ...)"),
-    "export": ("pipeline.export", "a scene's keypoints and matches as hloc's features.h5 / matches.h5 / pairs.txt"),
+    "reconstruct": ("pipeline.commands.reconstruct", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
+    "stage": ("pipeline.commands.stage", "run one stage on the files already in a scene's work folder"),
+    "fmatrix": ("pipeline.commands.fmatrix", "IMC2022: one fundamental matrix per test.csv pair"),
+    "synth": ("pipeline.commands.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
+    "evaluate": ("pipeline.commands.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),
+    "pairs": ("pipeline.commands.pairs", "select image pairs for one folder of images (exhaustive / retrieval / ...)"),
+    "export": ("pipeline.commands.export", "a scene's keypoints and matches as hloc's features.h5 / matches.h5 / pairs.txt"),
 }
 
 
@@ -41,9 +42,9 @@ def usage() -> str:
 
 def run_command(command: Callable[[list[str]], int | None], argv: list[str]) -> int:
     """Run one command's ``cli(argv)`` so that whatever goes wrong is one line and an exit code
-    (:mod:`pipeline.failures`): bad input 2, an I/O error 1, a busy folder 75, Ctrl-C 130, SIGTERM 143, and
+    (:mod:`pipeline.infra.failures`): bad input 2, an I/O error 1, a busy folder 75, Ctrl-C 130, SIGTERM 143, and
     anything else (a bug) 70, its traceback shown with ``PIPELINE_DEBUG=1``."""
-    from pipeline.failures import (  # after logging is set up: these import nothing heavy
+    from pipeline.infra.failures import (  # after logging is set up: these import nothing heavy
         EXIT_INPUT,
         EXIT_INTERNAL,
         EXIT_INTERRUPTED,
@@ -55,7 +56,7 @@ def run_command(command: Callable[[list[str]], int | None], argv: list[str]) -> 
         Terminated,
         fatal_io_error,
     )
-    from pipeline.locks import RunLockedError
+    from pipeline.infra.locks import RunLockedError
 
     log = logging.getLogger("pipeline")
     try:

@@ -1,10 +1,13 @@
 """Configuration: YAML files under configs/, dotted-key overrides from the command line, saved copies.
 
-``configs/default.yaml`` is the one source of defaults: it documents every key, and code reads
-defaults from it (``defaults("matcher.sift")``) instead of repeating them. ``SCHEMA`` below is the one
-place that says what each key may hold (type, range, choices); every value is checked against it
-before any work starts, and a key missing from it is unknown. A config file may name a ``base`` file
-(relative to itself) whose values it overrides.
+``configs/default.yaml`` is the one source of the defaults and of what each key may hold: the bracket
+that opens each key's comment (``[int 1..count]``, ``[one of a | b]``, ...) is read into :data:`SCHEMA`, so
+no key, default or range is written twice. Every value is checked against it before any work starts, and
+a key missing from it is unknown. A config file may name a ``base`` file (relative to itself) whose values
+it overrides. The loaded config remembers which keys its user gave (in files or ``--set``:
+:attr:`Config.given`), so that a profile laid over it (:func:`overlay_profile`) changes only the others,
+even where the user set a key to its default value. Overrides, profiles and the time budget's cheaper
+levels all change a config one way: :func:`with_values`.
 """
 
 from __future__ import annotations
@@ -12,35 +15,26 @@ from __future__ import annotations
 import copy
 import functools
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from pipeline.atomic import write_text_atomic
-from pipeline.failures import InputError
-from pipeline.io.limits import MAX_CONFIG_BYTES, read_text, shorten
+from pipeline.infra.failures import ConfigError, InputError, shorten
+from pipeline.io.atomic import write_text_atomic
+from pipeline.io.limits import MAX_CONFIG_BYTES, read_text
 
 _CHECKOUT_CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # From a checkout, configs/; from an installed wheel, the copy packaged as pipeline/configs/.
 CONFIG_DIR = _CHECKOUT_CONFIGS if _CHECKOUT_CONFIGS.is_dir() else Path(__file__).resolve().parent / "configs"
 DEFAULT_CONFIG = CONFIG_DIR / "default.yaml"
 
-MAX_SEED = 2**31 - 1 - 20  # OpenCV and pycolmap take 32-bit seeds; mapping attempts add up to 19
-# Upper bounds of the integer keys (every integer has one, so a huge value is a config error, not a crash deep in
-# OpenCV or COLMAP): counts of keypoints, pairs, inliers and images; image sides; RANSAC iterations; threads.
-MAX_COUNT = 10_000_000
-MAX_SIDE = 1 << 15
-MAX_ITERS = 100_000_000
-MAX_THREADS = 1024
-MATCHERS = ("topicfm", "sift", "hloc")
-CAMERA_MODES = ("auto", "per_size", "per_image")
-PAIR_STRATEGIES = ("exhaustive", "retrieval", "prematch", "topics", "file")
-
-
-class ConfigError(InputError):
-    """A config file or override that cannot be used; the message names the file or key."""
+# The named bounds of the annotations: counts of keypoints, pairs, inliers and images; image sides; RANSAC
+# iterations; threads; seeds (OpenCV and pycolmap take 32-bit seeds, mapping attempts add up to 19); a week in seconds.
+NAMED_BOUNDS: dict[str, float] = {"count": 10_000_000, "side": 1 << 15, "iters": 100_000_000, "threads": 1024,
+                                  "seed": 2**31 - 1 - 20, "week": 7 * 24 * 3600.0}
 
 
 @dataclass(frozen=True)
@@ -55,115 +49,62 @@ class Spec:
     items: tuple[str, ...] | None = None  # for lists: allowed items
 
 
-def _int(low: float | None = None, high: float | None = None, nullable: bool = False) -> Spec:
-    return Spec(int, low, high, nullable=nullable)
+class _Annotation:
+    """Reading the bracket that opens a key's comment in ``configs/default.yaml`` into a :class:`Spec`."""
+
+    KEY = re.compile(r"^(\s*)([A-Za-z_]\w*):(.*)$")
+    BRACKET = re.compile(r"#\s*\[([^\]]*)\]")
+
+    @staticmethod
+    def bound(text: str) -> float | None:
+        text = text.strip()
+        return None if not text else float(NAMED_BOUNDS[text]) if text in NAMED_BOUNDS else float(text)
+
+    @classmethod
+    def spec(cls, text: str, where: str) -> Spec:
+        kind, _, rest = text.strip().partition(" ")
+        nullable = kind.endswith("?")
+        kind = kind.rstrip("?")
+        if kind == "bool":
+            return Spec(bool, nullable=nullable)
+        if kind == "text":
+            return Spec(str, nullable=nullable)
+        if kind == "one" and rest.startswith("of "):
+            return Spec(str, choices=tuple(c.strip() for c in rest[3:].split("|")), nullable=nullable)
+        if kind == "list" and rest.startswith("of "):
+            return Spec(list, items=tuple(c.strip() for c in rest[3:].split("|")), nullable=nullable)
+        if kind in ("int", "number") and ".." in rest:
+            low, high = rest.split("..")
+            return Spec(int if kind == "int" else float, cls.bound(low), cls.bound(high), nullable=nullable)
+        raise ValueError(f"{where}: the annotation [{text}] is not one of [bool], [text], [int A..B], [number A..B], "
+                         "[one of a | b], [list of a | b] (a ? after the type allows null)")
+
+    @classmethod
+    def read(cls, path: Path) -> dict[str, Spec]:
+        """The spec of every key of ``path``, from its annotations (ValueError for a key without one)."""
+        specs: dict[str, Spec] = {}
+        stack: list[tuple[int, str]] = []
+        for lineno, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+            m = cls.KEY.match(line)
+            if not m:
+                continue
+            indent, key, rest = len(m.group(1)), m.group(2), m.group(3)
+            while stack and stack[-1][0] >= indent:
+                stack.pop()
+            dotted = ".".join([k for _, k in stack] + [key])
+            value = rest.split("#", 1)[0]
+            if not value.strip():
+                stack.append((indent, key))
+                continue
+            found = cls.BRACKET.search(rest)
+            if found is None:
+                raise ValueError(f"{path}:{lineno}: the key {dotted} has no [type] annotation")
+            specs[dotted] = cls.spec(found.group(1), f"{path}:{lineno}")
+        return specs
 
 
-def _num(low: float | None = None, high: float | None = None) -> Spec:
-    return Spec(float, low, high)
-
-
-BOOL, PATH = Spec(bool), Spec(str, nullable=True)
-
-SCHEMA: dict[str, Spec] = {
-    "pairs.strategies": Spec(list, items=PAIR_STRATEGIES),
-    "pairs.exhaustive_below": _int(0, MAX_COUNT),
-    "pairs.retrieval.top_k": _int(1, MAX_COUNT),
-    "pairs.retrieval.min_similarity": _num(-1.0, 1.0),
-    "pairs.retrieval.max_extra": _int(0, MAX_COUNT),
-    "pairs.retrieval.min_pairs_per_image": _int(0, MAX_COUNT),
-    "pairs.retrieval.vocabulary_size": _int(1, 4096),
-    "pairs.retrieval.max_size": _int(32, MAX_SIDE),
-    "pairs.retrieval.max_keypoints": _int(1, MAX_COUNT),
-    "pairs.retrieval.query_expansion": _int(0, MAX_COUNT),
-    "pairs.retrieval.connect": BOOL,
-    "pairs.prematch.max_size": _int(32, MAX_SIDE),
-    "pairs.prematch.max_keypoints": _int(1, MAX_COUNT),
-    "pairs.prematch.min_inliers": _int(8, MAX_COUNT),
-    "pairs.prematch.threshold_px": _num(1e-6),
-    "pairs.prematch.max_iters": _int(1, MAX_ITERS),
-    "pairs.topics.top_k": _int(1, MAX_COUNT),
-    "pairs.file": PATH,
-    "matcher.name": Spec(str, choices=MATCHERS),
-    "matcher.topicfm.weights": PATH,
-    "matcher.topicfm.variant": Spec(str, choices=("fast", "plus")),
-    "matcher.topicfm.max_size": _int(16, MAX_SIDE, nullable=True),
-    "matcher.topicfm.match_threshold": _num(0.0, 1.0),
-    "matcher.topicfm.device": Spec(str, choices=("auto", "cpu", "cuda")),
-    "matcher.topicfm.random_init": BOOL,
-    "matcher.topicfm.chunk_size": _int(1, MAX_COUNT),
-    "matcher.topicfm.allow_pickle": BOOL,
-    "matcher.topicfm.precision": Spec(str, choices=("auto", "fp32", "fp16", "bf16")),
-    "matcher.hloc.features": PATH,
-    "matcher.hloc.matches": PATH,
-    "matcher.sift.max_size": _int(32, MAX_SIDE, nullable=True),
-    "matcher.sift.max_keypoints": _int(1, MAX_COUNT),
-    "matcher.sift.root_sift": BOOL,
-    "matcher.sift.upright": BOOL,
-    "matcher.sift.ratio": _num(1e-6, 1.0),
-    "matcher.sift.mutual": BOOL,
-    "matcher.sift.contrast_threshold": _num(0.0),
-    "matcher.sift.clahe": _num(0.0, 40.0),
-    "matcher.sift.precision": Spec(str, choices=("auto", "fp32", "bf16")),
-    "matcher.sift.device": Spec(str, choices=("auto", "cpu", "cuda")),
-    "orientation.detect": BOOL,
-    "orientation.max_size": _int(32, MAX_SIDE),
-    "orientation.max_keypoints": _int(1, MAX_COUNT),
-    "orientation.threshold_px": _num(1e-6),
-    "orientation.min_inliers": _int(8, MAX_COUNT),
-    "orientation.min_agreement": _num(0.25, 1.0),
-    "keypoints.cell_px": _num(1e-6),
-    "verification.threshold_px": _num(1e-6),
-    "verification.scale_threshold": BOOL,
-    "verification.confidence": _num(0.0, 1.0),
-    "verification.max_iters": _int(1, MAX_ITERS),
-    "verification.min_inliers": _int(8, MAX_COUNT),
-    "cameras.model": Spec(str, choices=("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")),
-    "cameras.mode": Spec(str, choices=CAMERA_MODES),
-    "cameras.fallback_per_image": BOOL,
-    "cameras.fallback_error_ratio": _num(1.0),
-    "cameras.focal_prior": _num(1e-3),
-    "mapping.method": Spec(str, choices=("incremental", "global")),
-    "mapping.min_model_size": _int(2, MAX_COUNT),
-    "mapping.multiple_models": BOOL,
-    "mapping.num_threads": _int(-1, MAX_THREADS),
-    "mapping.min_num_matches": _int(1, MAX_COUNT),
-    "mapping.init_min_num_inliers": _int(1, MAX_COUNT),
-    "mapping.abs_pose_min_num_inliers": _int(1, MAX_COUNT),
-    "mapping.attempts": _int(1, 20),
-    "mapping.merge_models": BOOL,
-    "mapping.merge.min_inliers": _int(3, MAX_COUNT),
-    "mapping.merge.max_relative_error": _num(0.0001, 1.0),
-    "mapping.relaxed_pass": BOOL,
-    "mapping.relaxed.abs_pose_min_num_inliers": _int(3, MAX_COUNT),
-    "mapping.relaxed.abs_pose_min_inlier_ratio": _num(0.0, 1.0),
-    "mapping.relaxed.abs_pose_max_error": _num(0.1),
-    "mapping.relaxed.max_reg_trials": _int(1, 1000),
-    "mapping.final_ba": BOOL,
-    "mapping.principal_point.mode": Spec(str, choices=("centre", "where_determined", "always")),
-    "mapping.principal_point.max_sigma": _num(0.0, 1.0),
-    "mapping.principal_point.min_images": _int(2, MAX_COUNT),
-    "imc2025.min_cluster_size": _int(1, MAX_COUNT),
-    "imc2025.split_components": BOOL,
-    "run.seed": _int(0, MAX_SEED),
-    "run.colmap_log_level": _int(0, 3),
-    "run.colmap_timeout_s": Spec(float, 1.0, 7 * 24 * 3600.0, nullable=True),
-    "run.executor": Spec(str, choices=("local", "ray")),
-    "run.ray.address": PATH,
-    "run.ray.num_workers": _int(1, MAX_THREADS),
-    "run.ray.gpus_per_worker": _num(0.0),
-    "run.ray.parallel_scenes": BOOL,
-    "run.ray.cpus_per_worker": _num(0.0),
-    "run.ray.ship_images": BOOL,
-    "run.ray.chunk_pairs": _int(1, MAX_COUNT),
-    "run.ray.inflight_per_worker": _int(1, 1024),
-    "run.ray.max_restarts": _int(0, 1000),
-    "run.ray.start_timeout_s": _num(1.0, 7 * 24 * 3600.0),
-    "run.ray.stall_timeout_s": _num(1.0, 7 * 24 * 3600.0),
-    "fmatrix.threshold_px": _num(1e-6),
-    "fmatrix.confidence": _num(0.0, 1.0),
-    "fmatrix.max_iters": _int(1, MAX_ITERS),
-}
+SCHEMA: dict[str, Spec] = _Annotation.read(DEFAULT_CONFIG)
+MATCHERS: tuple[str, ...] = SCHEMA["matcher.name"].choices or ()
 
 
 # Keys that existed once: a config that still sets one gets this hint instead of a bare "unknown key".
@@ -200,17 +141,49 @@ def profile(name: str) -> dict:
     return data
 
 
-def overlay_profile(config: dict, name: str) -> dict:
-    """``config`` with the values of profile ``name`` on every key the config leaves at its default."""
-    out = copy.deepcopy(config)
-    values = profile(name)
-    for key in leaf_keys(values):
+class Config(dict):
+    """A loaded config: its sections, and the dotted keys its user gave (in config files other than the default,
+    or as ``--set``): :attr:`given`. Copies and pickles keep both."""
+
+    def __init__(self, data: Any = (), given: frozenset[str] | set[str] = frozenset()) -> None:
+        super().__init__(data)
+        self.given = frozenset(given)
+
+
+def given_keys(config: dict) -> frozenset[str]:
+    """The keys the user of ``config`` gave (none for a plain dict)."""
+    return getattr(config, "given", frozenset())
+
+
+def with_values(config: dict, values: dict[str, Any], given: bool = False) -> Config:
+    """``config`` with the dotted keys of ``values`` set (each must exist, with a value the schema allows); the
+    one way a config is changed: overrides (``given``: they count as the user's), profiles, the time budget."""
+    out = Config(copy.deepcopy(dict(config)), given_keys(config) | (set(values) if given else set()))
+    for key, value in values.items():
+        node = out
         *parents, last = key.split(".")
-        node, given, default = out, values, defaults()
         for part in parents:
-            node, given, default = node[part], given[part], default[part]
-        if node[last] == default[last]:
-            node[last] = given[last]
+            node = node[part]
+        node[last] = check_value(key, value, SCHEMA[key]) if key in SCHEMA else value
+    return out
+
+
+def overlay_profile(config: dict, name: str) -> Config:
+    """``config`` with the values of profile ``name`` on every key its user did not give (a key the user set
+    keeps the user's value, even where it equals the default)."""
+    values = profile(name)
+    given = given_keys(config)
+    return with_values(config, {k: v for k, v in _leaf_values(values).items() if k not in given})
+
+
+def _leaf_values(tree: dict) -> dict[str, Any]:
+    """Dotted key -> value of every value of a nested config."""
+    out: dict[str, Any] = {}
+    for key in leaf_keys(tree):
+        node: Any = tree
+        for part in key.split("."):
+            node = node[part]
+        out[key] = node
     return out
 
 
@@ -275,9 +248,10 @@ def defaults(section: str | None = None) -> dict:
     return copy.deepcopy(node)
 
 
-def load_config_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+def load_config_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> Config:
     """Read a YAML config, resolving its optional ``base`` chain (the default config is the root); a
-    chain that comes back to a file it already read is a ConfigError naming the loop."""
+    chain that comes back to a file it already read is a ConfigError naming the loop. The keys of every
+    file of the chain but the default are the given ones."""
     path = Path(path)
     if not path.exists() and not path.is_absolute() and (CONFIG_DIR / path).exists():
         path = CONFIG_DIR / path
@@ -288,9 +262,10 @@ def load_config_file(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
     base_name = data.pop("base", None)
     if base_name is None:
         if path.resolve() == DEFAULT_CONFIG.resolve():  # the root of every chain
-            return data
-        return deep_merge(defaults(), data)
-    return deep_merge(load_config_file((path.parent / str(base_name)).resolve(), (*_chain, path.resolve())), data)
+            return Config(data)
+        return Config(deep_merge(defaults(), data), set(leaf_keys(data)))
+    base = load_config_file((path.parent / str(base_name)).resolve(), (*_chain, path.resolve()))
+    return Config(deep_merge(base, data), base.given | set(leaf_keys(data)))
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -308,9 +283,11 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return parts, value
 
 
-def apply_overrides(config: dict, overrides: list[str]) -> dict:
-    """Apply dotted overrides; an unknown key is an error listing the keys that do exist there."""
-    config = copy.deepcopy(config)
+def apply_overrides(config: dict, overrides: list[str]) -> Config:
+    """Apply dotted overrides (``section.key=value``, the value read as YAML; the keys count as given); an
+    unknown key is an error listing the keys that do exist there."""
+    config = Config(copy.deepcopy(dict(config)), given_keys(config))
+    given = set(config.given)
     for text in overrides:
         parts, value = parse_override(text)
         node = config
@@ -326,8 +303,10 @@ def apply_overrides(config: dict, overrides: list[str]) -> dict:
                     raise ConfigError(f"override {shorten(repr(text))}: {'.'.join(parts)} is a section of keys "
                                       f"({', '.join(sorted(node[part]))}), not a value")
                 node[part] = value
+                given |= set(leaf_keys(value, tuple(parts))) if isinstance(value, dict) else {".".join(parts)}
             else:
                 node = node[part]
+    config.given = frozenset(given)
     return config
 
 
@@ -448,7 +427,7 @@ def validate_section(section: str, conf: dict) -> dict:
     return conf
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> dict:
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Load a config file (default: configs/default.yaml), apply command-line overrides, validate it all."""
     path = Path(path) if path else DEFAULT_CONFIG
     config = validate_config(load_config_file(path), str(path))

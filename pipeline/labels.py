@@ -20,9 +20,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from pipeline.evaluate import evaluate
-from pipeline.failures import InputError
+from pipeline.infra.failures import InputError
 from pipeline.io.limits import MAX_TABLE_BYTES, check_text_file
+from pipeline.metrics.evaluate import evaluate
 from pipeline.metrics.imc2024 import DEFAULT_THRESHOLDS, SCENE_THRESHOLDS
 from pipeline.metrics.tables import TableError, read_poses
 

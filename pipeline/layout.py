@@ -15,10 +15,10 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.failures import InputError
-from pipeline.images import IMAGE_EXTENSIONS, list_images
+from pipeline.infra.failures import InputError
+from pipeline.infra.paths import UnsafePathError, check_name
+from pipeline.io.images import IMAGE_EXTENSIONS, list_images
 from pipeline.io.limits import MAX_TABLE_BYTES, open_text
-from pipeline.paths import UnsafePathError, check_name
 
 logger = logging.getLogger(__name__)
 
@@ -134,7 +134,7 @@ def read_csv_rows(path: Path, columns: Sequence[str], what: str, check_header: C
 
     ``check_header`` gets the header's columns and raises for a wrong one. ``names`` maps the columns
     that become path components (dataset, scene, image file) to the component they give; each must be
-    a plain name (:func:`pipeline.paths.check_name`: no separator, not ``..``, at most 255 bytes), so no
+    a plain name (:func:`pipeline.infra.paths.check_name`: no separator, not ``..``, at most 255 bytes), so no
     row can point outside the data or work folder. A LayoutError names the file and the line for an
     empty value or such a name, a file that is not UTF-8 text (a byte-order mark is accepted), a CSV
     syntax error, or a header with no rows.

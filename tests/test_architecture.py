@@ -1,16 +1,29 @@
-"""The package's structure: no import cycle anywhere, stages never import each other, and the
-shared vocabulary (pairs, HDF5 files, geometry) lives outside the stages."""
+"""The package's structure: no import cycle anywhere, the packages in floors that only import downwards,
+stages that never import each other and all share one shape, and the stage table naming real modules."""
 
 from __future__ import annotations
 
 import ast
+import inspect
 from pathlib import Path
 
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "pipeline"
-STAGE_MODULES = {"pipeline.pairs", "pipeline.orientation", "pipeline.match_pairs", "pipeline.keypoints", "pipeline.verification",
-                 "pipeline.database", "pipeline.mapping"}
+# The floors of the house, lowest first: a module imports only from its own package or a lower floor.
+FLOORS: tuple[tuple[str, ...], ...] = (
+    ("infra",),
+    ("io",),
+    ("config", "layout"),
+    ("sfm", "topicfm", "metrics"),
+    ("matchers", "labels", "synth"),
+    ("pairing", "ray", "outputs"),
+    ("stages", "imc2025"),
+    ("run",),
+    ("commands",),
+    ("cli",),
+    ("__main__",),
+)
 
 
 def module_name(path: Path) -> str:
@@ -72,18 +85,54 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
 
 def test_no_import_cycle_in_the_package() -> None:
     graph = package_imports()
-    assert "pipeline.reconstruct" in graph and graph["pipeline.reconstruct"]  # the parser sees imports
+    assert "pipeline.run.scene" in graph and graph["pipeline.run.scene"]  # the parser sees imports
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
 
-def test_stages_never_import_each_other() -> None:
+def _part(module: str) -> str:
+    """The package (or top-level module) of ``pipeline`` a module belongs to."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "pipeline"
+
+
+def test_every_package_stands_on_one_floor_and_imports_only_downwards() -> None:
+    floor = {part: n for n, parts in enumerate(FLOORS) for part in parts}
     graph = package_imports()
-    for stage in STAGE_MODULES:
-        others = {d for d in graph[stage] if any(d == s or d.startswith(s + ".") for s in STAGE_MODULES - {stage})}
+    parts = {_part(m) for m in graph} - {"pipeline"}
+    assert parts <= set(floor), f"packages on no floor: {sorted(parts - set(floor))}"
+    upward = sorted((m, d) for m, deps in graph.items() for d in deps
+                    if _part(m) != "pipeline" and _part(d) != _part(m) and floor[_part(d)] >= floor[_part(m)])
+    assert upward == [], f"imports that do not go down a floor: {upward}"
+
+
+def test_stages_never_import_each_other() -> None:
+    from pipeline.stages import TABLE
+
+    stage_modules = {s.module for s in TABLE}
+    graph = package_imports()
+    for stage in stage_modules:
+        others = graph[stage] & (stage_modules - {stage})
         assert not others, f"{stage} imports the stage(s) {sorted(others)}"
 
 
+def test_every_stage_has_the_one_shape_and_the_table_names_them_all() -> None:
+    from pipeline.stages import BY_NAME, SCENE_FILE, TABLE
+
+    modules = {f"pipeline.stages.{p.stem}" for p in (PACKAGE / "stages").glob("*.py") if p.stem not in ("__init__", "cache")}
+    assert {s.module for s in TABLE} == modules  # every stage module is in the table, and only those
+    for stage in TABLE:
+        run = stage.load().run
+        signature = inspect.signature(run)
+        assert list(signature.parameters) == ["conf", "inputs", "out"], stage.name
+        assert [p.annotation for p in signature.parameters.values()] == ["dict", "StageInputs", "Path"], stage.name
+        assert signature.return_annotation == "Path", stage.name
+        for name in stage.inputs:  # a stage reads only the outputs of stages before it
+            assert name == "scene" or list(BY_NAME).index(name) < list(BY_NAME).index(stage.name), (stage.name, name)
+    assert len({s.output for s in TABLE} | {SCENE_FILE}) == len(TABLE) + 1  # one output each, none shared
+
+
+@pytest.mark.slow
 def test_every_module_imports_cleanly_in_a_fresh_interpreter() -> None:
     import subprocess
     import sys

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import load_config
-from pipeline.runner import run
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop

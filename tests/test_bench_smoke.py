@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.submission import write_submission
+from pipeline.outputs.submission import write_submission
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "bench"))
@@ -19,9 +19,9 @@ sys.path.insert(0, str(REPO / "bench"))
 import bench_multiview  # noqa: E402
 import bench_twoview  # noqa: E402
 
-from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.layout import detect_layout  # noqa: E402
 from pipeline.matchers import load_matcher  # noqa: E402
+from pipeline.metrics.evaluate import evaluate  # noqa: E402
 from pipeline.synth import make_scene  # noqa: E402
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop

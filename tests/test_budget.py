@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.budget import LEVELS, TimeBudget, degrade, scene_work
 from pipeline.config import load_config
 from pipeline.layout import Row, SceneInput
+from pipeline.run.budget import LEVELS, TimeBudget, degrade, scene_work
 
 
 def scene(name: str, n: int) -> SceneInput:
@@ -48,7 +48,7 @@ def test_scene_that_would_overrun_its_share_is_degraded_and_changes_are_logged(c
     budget.plan(scene("a", 10), config, 0.0)
     # a: 55 units in 500 s -> ~9.1 s/unit; b's share is 500 * 55 / 110 = 250 s, full estimate 500 s,
     # "reduced" (0.5625) 281 s is too much, "low" (0.25) 125 s fits.
-    with caplog.at_level("WARNING", logger="pipeline.budget"):
+    with caplog.at_level("WARNING", logger="pipeline.run.budget"):
         b = budget.plan(scene("b", 10), config, 500.0)
     decision = budget.decisions[-1]
     assert decision.level == "low"

@@ -23,6 +23,7 @@ def test_every_config_file_loads() -> None:
         load_config(path)
 
 
+@pytest.mark.slow
 def test_every_key_is_settable_with_set() -> None:
     config = load_config()
     for key in leaf_keys(config):
@@ -90,11 +91,11 @@ class Tracked(dict):
 
 @pytest.mark.slow
 def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path, monkeypatch) -> None:
-    from pipeline import database, mapping
-    from pipeline.runner import run
+    from pipeline.run.runner import run
+    from pipeline.sfm import colmap_db, mapper
     from pipeline.synth import make_scene
 
-    for module in (database, mapping):  # COLMAP's calls in this process, so that their reads are recorded too
+    for module in (colmap_db, mapper):  # COLMAP's calls in this process, so that their reads are recorded too
         monkeypatch.setattr(module, "run_isolated", lambda fn, args, *rest, **options: fn(*args))
     make_scene(tmp_path / "data", n_images=6, seed=0, size=(320, 240))
     recorder = Recorder()
@@ -109,3 +110,37 @@ def test_every_key_the_pipeline_reads_is_in_the_default_config(tmp_path: Path, m
             "matcher.name", "matcher.sift", "cameras.focal_prior"} <= recorder.read
     unknown = sorted(recorder.read - known)
     assert not unknown, f"code reads config keys that configs/default.yaml does not have: {unknown}"
+
+
+def test_a_key_the_user_gave_wins_over_a_profile_even_at_its_default(tmp_path: Path) -> None:
+    from pipeline.config import overlay_profile
+
+    assert load_config(None, [])["mapping"]["relaxed_pass"] is True  # the default; the IMC2025 profile turns it off
+    assert overlay_profile(load_config(None, []), "imc2025")["mapping"]["relaxed_pass"] is False
+    mine = tmp_path / "mine.yaml"
+    mine.write_text("mapping:\n  relaxed_pass: true\n")  # set, to the default value
+    assert "mapping.relaxed_pass" in load_config(mine, []).given
+    assert overlay_profile(load_config(mine, []), "imc2025")["mapping"]["relaxed_pass"] is True
+    assert overlay_profile(load_config(None, ["mapping.relaxed_pass=true"]), "imc2025")["mapping"]["relaxed_pass"] is True
+    kaggle = load_config("configs/kaggle.yaml", [])  # a base chain: the keys of every file but the default are given
+    assert {"matcher.name", "mapping.num_threads", "matcher.topicfm.weights"} <= kaggle.given
+    assert "verification.threshold_px" not in kaggle.given
+    import copy
+    import pickle
+
+    assert copy.deepcopy(kaggle).given == kaggle.given == pickle.loads(pickle.dumps(kaggle)).given
+
+
+def test_the_schema_is_read_from_the_annotations_of_the_default_config(tmp_path: Path) -> None:
+    from pipeline.config import SCHEMA, _Annotation
+
+    assert set(SCHEMA) == set(leaf_keys(load_config(None, [])))  # every key has one, and nothing else does
+    assert SCHEMA["pairs.retrieval.top_k"].low == 1 and SCHEMA["pairs.retrieval.top_k"].high == 10_000_000
+    assert SCHEMA["matcher.topicfm.max_size"].nullable and SCHEMA["matcher.name"].choices == ("topicfm", "sift", "hloc")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a:\n  b: 1  # no bracket here\n")
+    with pytest.raises(ValueError, match="bad.yaml:2: the key a.b has no"):
+        _Annotation.read(bad)
+    bad.write_text("a: 1  # [integer 1..3]\n")
+    with pytest.raises(ValueError, match="is not one of"):
+        _Annotation.read(bad)

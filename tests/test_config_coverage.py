@@ -1,7 +1,7 @@
 """Every config key does something and is in the cache key of what it changes.
 
 Each key of ``configs/default.yaml`` is classified below: keyed by a stage (its whole section goes into the
-stage's sidecar key, ``pipeline/reconstruct.py``'s ``STAGE_TABLE``), keyed by the matcher's signature (the
+stage's sidecar key: the sections of its row of ``pipeline.stages.TABLE``), keyed by the matcher's signature (the
 matches file's key), read fresh on every run (nothing cached depends on it), or operational (how the
 work is run, never what it produces). A new key must be classified here, and a key of the matcher must
 change the signature unless it is listed as not changing the matches.
@@ -14,10 +14,11 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cache import stage_key
 from pipeline.config import defaults, leaf_keys, load_config
+from pipeline.io.digest import stage_key
 from pipeline.matchers import load_matcher
-from pipeline.pairs import pairs_signature
+from pipeline.pairing import pairs_signature
+from pipeline.stages import TABLE, stage_config
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -85,12 +86,17 @@ def test_every_key_is_read_by_the_code() -> None:
 
 
 def test_the_stage_sections_are_what_the_stages_hash() -> None:
-    source = (REPO / "pipeline" / "reconstruct.py").read_text()
-    table = source[source.index("STAGE_TABLE"):]
-    for section in ("verification", "cameras", "mapping"):
-        assert f's.config["{section}"]' in table, section
-    assert 's.config["orientation"]' in source and 's.config["keypoints"]["cell_px"]' in source
-    assert table.count('s.config["run"]["seed"]') >= 2  # verification's key and mapping's key
+    sections = {stage.name: set(stage.sections) for stage in TABLE}  # the stage table: what each stage is given
+    assert {"verification", "run.seed"} <= sections["verification"] and "cameras" in sections["database"]
+    assert {"mapping", "run.seed"} <= sections["mapping"] and {"cameras", "mapping", "run.seed"} <= sections["camera_check"]
+    assert "orientation" in sections["orientation"] and "keypoints" in sections["keypoints"]
+    for stage in TABLE:  # a stage without its own key_parts hashes exactly the config it is given
+        if stage.sections and not hasattr(stage.load(), "key_parts"):
+            conf = load_config(None, [])
+            first = stage.sections[0]
+            key = next(k for k in leaf_keys(defaults(first)) if isinstance(_value(conf, f"{first}.{k}"), (int, float)))
+            changed = load_config(None, [f"{first}.{key}={_other(_value(conf, f'{first}.{key}'))}"])
+            assert stage_key(stage_config(conf, stage.sections)) != stage_key(stage_config(changed, stage.sections)), stage
     conf = load_config(None, [])
     base = stage_key(pairs_signature(conf["pairs"], conf["matcher"]["topicfm"]))
     for key in leaf_keys(conf["pairs"]):
@@ -98,6 +104,13 @@ def test_the_stage_sections_are_what_the_stages_hash() -> None:
             continue  # choosing the file strategy needs a list on disk (tests/test_hloc_interchange.py)
         changed = load_config(None, [f"pairs.{key}={_other(defaults('pairs.' + key))}"])
         assert stage_key(pairs_signature(changed["pairs"], changed["matcher"]["topicfm"])) != base, key
+
+
+def _value(config: dict, dotted: str) -> object:
+    node = config
+    for part in dotted.split("."):
+        node = node[part]
+    return node
 
 
 def _other(value: object) -> object:

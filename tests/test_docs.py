@@ -36,7 +36,7 @@ def _expand(span: str) -> list[str]:
 
 
 def _module_exists(dotted: str) -> bool:
-    """``pipeline.a.b`` names a module, or an attribute of one (``pipeline.paths.remove_tree``)."""
+    """``pipeline.a.b`` names a module, or an attribute of one (``pipeline.infra.paths.remove_tree``)."""
     parts = dotted.split(".")
     obj = importlib.import_module(parts[0])
     for i, part in enumerate(parts[1:], start=2):
@@ -109,3 +109,50 @@ def test_the_configuration_page_lists_every_key_with_its_default() -> None:
         for part in key.split("."):
             node = node[part]
         assert json.loads(listed[key]) == node, key
+
+
+def _options_of(command: str, capsys) -> set[str]:
+    """The options a command's --help lists."""
+    from pipeline.cli import main
+
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    return set(re.findall(r"(?<![\w-])(--[a-z][\w-]*)", capsys.readouterr().out))
+
+
+def test_every_option_the_docs_give_a_command_is_one_of_its_options(capsys) -> None:
+    options = {command: _options_of(command, capsys) for command in COMMANDS}
+    wrong = []
+    for doc in DOCS:
+        lines = doc.read_text(encoding="utf-8").splitlines()
+        for n, line in enumerate(lines):
+            found = re.search(r"python -m pipeline (\w+)", line)
+            if not found or found.group(1) not in COMMANDS:
+                continue
+            text = line[found.end():]
+            while text.rstrip().endswith("\\") and n + 1 < len(lines):  # a command continued on the next line
+                n += 1
+                text += " " + lines[n]
+            text = text.split("`")[0] if "`" in line[:found.start()] else text  # a span ends at its backtick
+            for option in re.findall(r"(?<![\w-])(--[a-z][\w-]*)", text):
+                if option not in options[found.group(1)]:
+                    wrong.append(f"{doc.relative_to(REPO)}:{n + 1}: {found.group(1)} {option}")
+    assert wrong == [], wrong
+    every = set().union(*options.values())
+    page = (REPO / "docs" / "commands.md").read_text(encoding="utf-8")
+    named = set(re.findall(r"`(--[a-z][\w-]*)", page))
+    assert named - every == set(), f"docs/commands.md names options no command has: {sorted(named - every)}"
+
+
+def test_the_stage_signature_the_docs_give_is_the_stages_own() -> None:
+    import inspect
+
+    from pipeline.stages import TABLE
+
+    real = {tuple(inspect.signature(s.load().run).parameters) for s in TABLE}
+    assert real == {("conf", "inputs", "out")}
+    claims = [(doc, m.group(1)) for doc in DOCS for m in re.finditer(r"`run\(([^`)]*)\)", doc.read_text(encoding="utf-8"))]
+    assert claims, "the docs no longer say what a stage's function looks like"
+    for doc, args in claims:
+        names = tuple(a.split(":")[0].strip() for a in args.split(","))
+        assert names == ("conf", "inputs", "out"), f"{doc.relative_to(REPO)}: run({args}) is not the stages' signature"

@@ -1,4 +1,4 @@
-"""Tests of ``python -m pipeline evaluate`` and ``pipeline.evaluate.evaluate``."""
+"""Tests of ``python -m pipeline evaluate`` and ``pipeline.metrics.evaluate.evaluate``."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 from pipeline.cli import main
-from pipeline.evaluate import evaluate
+from pipeline.metrics.evaluate import evaluate
 from pipeline.metrics.tables import TableError, image_key
 
 SUBMISSION_COLUMNS = ["image_path", "dataset", "scene", "rotation_matrix", "translation_vector"]
@@ -176,7 +176,7 @@ def evaluate_args(labels: Path, thresholds: Path, submission: Path, metric: str,
 
 
 def evaluate_warnings(caplog) -> list[str]:
-    return [r.getMessage() for r in caplog.records if r.name == "pipeline.evaluate" and r.levelno == logging.WARNING]
+    return [r.getMessage() for r in caplog.records if r.name == "pipeline.metrics.evaluate" and r.levelno == logging.WARNING]
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")
@@ -190,7 +190,7 @@ def test_unusable_pose_scores_as_unregistered(tmp_path, capsys, caplog, metric, 
     submission = tmp_path / "bad_pose.csv"
     sub.to_csv(submission, index=False)
     scores = tmp_path / "scores.json"
-    with caplog.at_level(logging.WARNING, logger="pipeline.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.metrics.evaluate"):
         rc, _, err = run_cli(evaluate_args(labels_csv, thresholds_csv, submission, metric, "--json", str(scores)),
                              capsys)
     assert rc == 0 and "Traceback" not in err
@@ -211,7 +211,7 @@ def test_imc2025_nan_poses_are_unregistered_not_errors(tmp_path, caplog):
     labels_csv, thresholds_csv, labels = small_labels(tmp_path)
     sub = as_submission(labels)
     sub.loc[[0, 3], ["rotation_matrix", "translation_vector"]] = [";".join(["nan"] * 9), "nan;nan;nan"]
-    with caplog.at_level(logging.WARNING, logger="pipeline.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.metrics.evaluate"):
         result = evaluate(labels_csv, thresholds_csv, sub, metric="imc2025")
     (warning,) = evaluate_warnings(caplog)
     assert "2 unregistered (non-finite) pose(s)" in warning
@@ -228,7 +228,7 @@ def test_missing_images_error_or_one_warning_for_every_metric(tmp_path, capsys, 
     assert rc == 2 and out == "" and "Traceback" not in err
     assert err.count("\n") == 1 and err.startswith(f"error: {submission}: image 'd/s/images/0001.jpg'")
     assert "missing from the submission" in err and "--allow-missing" in err
-    with caplog.at_level(logging.WARNING, logger="pipeline.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.metrics.evaluate"):
         rc, out, err = run_cli(args + ["--allow-missing"], capsys)
     assert rc == 0 and "mean over datasets" in out
     (warning,) = evaluate_warnings(caplog)
@@ -238,7 +238,7 @@ def test_missing_images_error_or_one_warning_for_every_metric(tmp_path, capsys, 
 
 def test_missing_images_warning_names_the_first_few(tmp_path, caplog):
     labels_csv, thresholds_csv, labels = small_labels(tmp_path)
-    with caplog.at_level(logging.WARNING, logger="pipeline.evaluate"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.metrics.evaluate"):
         evaluate(labels_csv, thresholds_csv, as_submission(labels).iloc[:1], "imc2024", allow_missing=True)
     (warning,) = evaluate_warnings(caplog)
     assert "5 GT image(s) missing" in warning and warning.endswith("and 2 more")
@@ -338,6 +338,7 @@ def test_unwritable_json_is_one_line(tmp_path, capsys):
     assert rc == 2 and err.startswith(f"error: {target}: cannot write") and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_nan_rotation_in_a_real_process_has_no_traceback(tmp_path):
     labels_csv, thresholds_csv, labels = small_labels(tmp_path)
     sub = as_submission(labels)

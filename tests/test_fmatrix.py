@@ -58,7 +58,7 @@ def test_fmatrix_missing_test_csv_is_a_clear_error(tmp_path: Path, caplog) -> No
 
 
 def test_the_seed_draws_other_samples_and_the_mask_keeps_the_input_order() -> None:
-    from pipeline.geometry import estimate_fundamental
+    from pipeline.sfm.geometry import estimate_fundamental
 
     rng = np.random.default_rng(0)
     X = np.c_[rng.uniform(-2, 2, (300, 2)), rng.uniform(4, 8, 300)]  # points in front of both cameras
@@ -76,3 +76,45 @@ def test_the_seed_draws_other_samples_and_the_mask_keeps_the_input_order() -> No
     assert not np.array_equal(results[0][0], results[1][0]) and not np.array_equal(results[1][0], results[2][0])
     again = estimate_fundamental(pts0, pts1, 1.0, 0.999, 10000, 1)
     assert np.array_equal(again[0], results[1][0]) and np.array_equal(again[1], results[1][1])  # deterministic
+
+
+def _imc2022_train(scene, root: Path, scale: float = 1.0) -> Path:
+    """``scene`` written as an IMC2022 train folder: ``<scene>/calibration.csv`` (space-separated K, R, T per image
+    id) and ``scaling_factors.csv``."""
+    folder = root / "train" / "b1"
+    folder.mkdir(parents=True)
+    with open(folder / "calibration.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image_id", "camera_intrinsics", "rotation_matrix", "translation_vector"])
+        for name in scene.names:
+            w.writerow([Path(name).stem] + [" ".join(repr(float(v)) for v in np.ravel(m))
+                                            for m in (scene.K[name], scene.R[name], scene.t[name])])
+    (root / "train" / "scaling_factors.csv").write_text(f"scene,scaling_factor\nb1,{scale}\n")
+    return root / "train"
+
+
+def test_an_fmatrix_submission_is_scored_with_the_imc2022_metric(tmp_path: Path, capsys) -> None:
+    from pipeline.metrics.imc2022 import fundamental_from_poses
+
+    scene = make_scene(tmp_path / "synth", n_images=5, seed=2)
+    train = _imc2022_train(scene, tmp_path / "imc2022")
+    names = scene.names
+    exact, bad = tmp_path / "exact.csv", tmp_path / "bad.csv"
+    for path, good in ((exact, True), (bad, False)):
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["sample_id", "fundamental_matrix"])
+            for a, b in [(names[0], names[1]), (names[1], names[3]), (names[2], names[4])]:
+                F = fundamental_from_poses(scene.K[a], scene.R[a], scene.t[a], scene.K[b], scene.R[b], scene.t[b])
+                F = F if good else np.eye(3)
+                w.writerow([f"phototourism;b1;{Path(a).stem}-{Path(b).stem}", " ".join(f"{v:.8e}" for v in F.ravel())])
+    assert main(["evaluate", "--metric", "imc2022", "--labels", str(train), "--submission", str(exact),
+                 "--json", str(tmp_path / "scores.json")]) == 0
+    assert "| phototourism | b1 | 1.0000 |" in capsys.readouterr().out
+    assert main(["evaluate", "--metric", "imc2022", "--labels", str(train), "--submission", str(bad)]) == 0
+    assert "| phototourism | b1 | 0.0000 |" in capsys.readouterr().out
+    (tmp_path / "wrong.csv").write_text("sample_id,fundamental_matrix\nphototourism;b1;0000-nope,1 0 0 0 1 0 0 0 1\n")
+    assert main(["evaluate", "--metric", "imc2022", "--labels", str(train), "--submission", str(tmp_path / "wrong.csv")]) == 2
+    with pytest.raises(SystemExit) as usage:  # the other metrics need their thresholds
+        main(["evaluate", "--metric", "imc2023", "--labels", str(train), "--submission", str(exact)])
+    assert usage.value.code == 2

@@ -12,9 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import hardware
 from pipeline.config import ConfigError
+from pipeline.infra import hardware
 from pipeline.matchers.sift import SiftMatcher
+from tests.hardware_helpers import forced
 
 REPO = Path(__file__).resolve().parents[1]
 AMX = hardware.CpuInfo("test Xeon", frozenset({"avx2", "avx512f", "avx512bw", "avx512_bf16", "amx_bf16"}))
@@ -36,7 +37,7 @@ def test_cpu_classes_and_the_onednn_cap() -> None:
 
 
 def test_the_onednn_cap_is_read_from_the_environment() -> None:
-    code = "from pipeline import hardware; c = hardware.cpu(); print(c.isa_cap, c.native_bf16, c.isa_class)"
+    code = "from pipeline.infra import hardware; c = hardware.cpu(); print(c.isa_cap, c.native_bf16, c.isa_class)"
     env = {"ONEDNN_MAX_CPU_ISA": "avx2", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(REPO)}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     cap, native, isa = out.split()
@@ -44,17 +45,17 @@ def test_the_onednn_cap_is_read_from_the_environment() -> None:
 
 
 def test_sift_search_follows_the_hardware() -> None:
-    with hardware.forced(cpu=AVX2):
+    with forced(cpu=AVX2):
         assert hardware.sift_search("auto", "cpu") == ("fp32", "no native bf16 products on this CPU (AVX2)")
         assert hardware.sift_search("bf16", "cpu")[0] == "bf16"  # asked for: runs (emulated, slower)
         assert "emulated" in hardware.sift_search("bf16", "cpu")[1]
-    with hardware.forced(cpu=AMX):
+    with forced(cpu=AMX):
         assert hardware.sift_search("auto", "cpu") == ("bf16", "AMX bf16 products")
         assert hardware.sift_search("fp32", "cpu")[0] == "fp32"
     for faster, choice in ((True, "bf16"), (False, "fp32")):  # flags do not settle it: the measurement does
-        with hardware.forced(cpu=ZEN4, bf16_products_faster=faster):
+        with forced(cpu=ZEN4, bf16_products_faster=faster):
             assert hardware.sift_search("auto", "cpu")[0] == choice
-    with hardware.forced(cuda=T4):
+    with forced(cuda=T4):
         assert hardware.sift_search("auto", "cuda")[0] == "cuda"
         assert hardware.resolve_device("auto", "matcher.sift.device") == "cuda"
 
@@ -67,36 +68,36 @@ def test_the_micro_benchmark_answers_on_this_machine() -> None:
 
 
 def test_topicfm_precision_follows_the_hardware() -> None:
-    with hardware.forced(cpu=AMX, bf16_convolution=True):
+    with forced(cpu=AMX, bf16_convolution=True):
         assert hardware.topicfm_precision("auto", "cpu")[0] == "bf16"
-    with hardware.forced(cpu=AMX, bf16_convolution=False):  # flags say yes, torch's kernel says no
+    with forced(cpu=AMX, bf16_convolution=False):  # flags say yes, torch's kernel says no
         assert hardware.topicfm_precision("auto", "cpu")[0] == "fp32"
-    with hardware.forced(cpu=AVX2, bf16_convolution=True):
+    with forced(cpu=AVX2, bf16_convolution=True):
         assert hardware.topicfm_precision("auto", "cpu")[0] == "fp32"
-    with hardware.forced(cuda=T4):
+    with forced(cuda=T4):
         assert hardware.topicfm_precision("auto", "cuda")[0] == "fp16"
     for faster, choice in ((True, "fp16"), (False, "fp32")):  # P100: no tensor cores, measured
-        with hardware.forced(cuda=P100, cuda_fp16_faster=faster):
+        with forced(cuda=P100, cuda_fp16_faster=faster):
             assert hardware.topicfm_precision("auto", "cuda")[0] == choice
-    with hardware.forced(cuda=A100):
+    with forced(cuda=A100):
         assert hardware.topicfm_precision("bf16", "cuda")[0] == "bf16"
 
 
-@pytest.mark.parametrize(("forced", "precision", "device", "message"), [
+@pytest.mark.parametrize(("capabilities", "precision", "device", "message"), [
     ({}, "fp16", "cpu", "matcher.topicfm.precision=fp16: fp16 autocast is for CUDA devices"),
     ({"cuda": T4}, "bf16", "cuda", "matcher.topicfm.precision=bf16: the GPU Tesla T4 (compute capability 7.5"),
     ({"cpu": AVX2, "bf16_convolution": False}, "bf16", "cpu",
      "matcher.topicfm.precision=bf16: torch cannot run bf16 convolutions on this CPU (test EPYC"),
 ])
-def test_precisions_the_hardware_cannot_run_are_one_clear_error(forced, precision, device, message) -> None:
-    with hardware.forced(**forced), pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")):
+def test_precisions_the_hardware_cannot_run_are_one_clear_error(capabilities, precision, device, message) -> None:
+    with forced(**capabilities), pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(".", r"\.")):
         hardware.topicfm_precision(precision, device)
 
 
 def test_cuda_asked_for_without_a_gpu() -> None:
-    with hardware.forced(cuda=None), pytest.raises(ConfigError, match="matcher.topicfm.device=cuda: no CUDA device"):
+    with forced(cuda=None), pytest.raises(ConfigError, match="matcher.topicfm.device=cuda: no CUDA device"):
         hardware.resolve_device("cuda", "matcher.topicfm.device")
-    with hardware.forced(cuda=None):
+    with forced(cuda=None):
         assert hardware.resolve_device("auto", "matcher.topicfm.device") == "cpu"
 
 
@@ -107,9 +108,9 @@ def test_both_sift_searches_give_the_same_matches_and_say_which_ran(caplog, monk
     image = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     shifted = np.ascontiguousarray(image[20:580, 30:770])
     out = {}
-    with caplog.at_level(logging.INFO, logger="pipeline.hardware"):
+    with caplog.at_level(logging.INFO, logger="pipeline.infra.hardware"):
         for cpu in (AVX2, AMX):
-            with hardware.forced(cpu=cpu, cuda=None):
+            with forced(cpu=cpu, cuda=None):
                 matcher = SiftMatcher(max_keypoints=3000)
             out[matcher.search] = matcher.match(image, shifted)
             assert matcher.signature() == SiftMatcher(max_keypoints=3000, precision="fp32", device="cpu").signature()
@@ -127,6 +128,7 @@ def test_both_sift_searches_give_the_same_matches_and_say_which_ran(caplog, monk
     (["matcher.topicfm.device=cuda"], "matcher.topicfm.device=cuda: no CUDA device"),
     (["matcher.name=sift", "matcher.sift.device=cuda"], "matcher.sift.device=cuda: no CUDA device"),
 ])
+@pytest.mark.slow
 def test_cli_gives_one_line_and_exit_2(tmp_path: Path, overrides: list[str], message: str) -> None:
     if hardware.cuda() is not None and "no CUDA device" in message:
         pytest.skip("this machine has a CUDA device")

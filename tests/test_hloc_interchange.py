@@ -20,8 +20,8 @@ import pytest
 from pipeline.cli import main as cli_main
 from pipeline.config import ConfigError, load_config
 from pipeline.io.pairs_file import write_pairs
-from pipeline.pairs import pairs_signature, select_pairs
-from pipeline.runner import run
+from pipeline.pairing import pairs_signature, select_pairs
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 
 NAMES = [f"image_{i:03d}.png" for i in range(30)]

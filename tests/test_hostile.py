@@ -25,10 +25,10 @@ import pycolmap
 import pytest
 
 from pipeline.config import ConfigError, load_config
-from pipeline.evaluate import evaluate
+from pipeline.infra.paths import MARKER, work_name
 from pipeline.io.pairs_file import read_pairs
-from pipeline.paths import MARKER, work_name
-from pipeline.runner import run
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 from tests.cli_helpers import IDENTITY, REPO, cli, copy_data, registered_rows, scene_images
 
@@ -64,6 +64,7 @@ def one_line_error(proc: subprocess.CompletedProcess) -> str:
 
 # --- 1. a lock planted as a link --------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["work", "out"])
 def test_a_lock_planted_as_a_symlink_is_never_written_through(scene6: Path, tmp_path: Path, which: str) -> None:
     outside = tmp_path / "outside"
@@ -90,6 +91,7 @@ def test_pairs_never_replaces_an_input_image(scene6: Path, tmp_path: Path) -> No
     assert snapshot(images) == before
 
 
+@pytest.mark.slow
 def test_synth_never_writes_over_a_folder_it_did_not_write(tmp_path: Path) -> None:
     mine = tmp_path / "mine"
     (mine / "train").mkdir(parents=True)
@@ -125,6 +127,7 @@ def test_fmatrix_never_replaces_test_csv(tmp_path: Path) -> None:
 
 # --- 3-4. devices, depth and size limits on text inputs; long names cut in messages ---------------------------------
 
+@pytest.mark.slow
 def test_a_config_whose_base_is_a_device_or_too_deep_is_one_line(tmp_path: Path) -> None:
     zero = tmp_path / "zero.yaml"
     zero.write_text("base: /dev/zero\n")
@@ -149,6 +152,7 @@ def test_a_config_whose_base_is_a_device_or_too_deep_is_one_line(tmp_path: Path)
     assert proc.returncode == 2 and "not a regular file" in one_line_error(proc)
 
 
+@pytest.mark.slow
 def test_a_sample_submission_that_is_a_fifo_does_not_hang(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     os.mkfifo(root / "sample_submission.csv")
@@ -156,6 +160,7 @@ def test_a_sample_submission_that_is_a_fifo_does_not_hang(scene6: Path, tmp_path
     assert proc.returncode == 2 and "not a regular file" in one_line_error(proc)
 
 
+@pytest.mark.slow
 def test_a_huge_line_in_a_pairs_file_is_refused_in_one_short_line(scene6: Path, tmp_path: Path) -> None:
     listed = tmp_path / "pairs.txt"
     listed.write_text("0000.png " + "x" * 5_000_000 + "\n0000.png 0001.png\n")
@@ -171,6 +176,7 @@ def test_a_huge_line_in_a_pairs_file_is_refused_in_one_short_line(scene6: Path, 
 
 # --- 5. --model-out: the user's folders, checked before any work --------------------------------------------------
 
+@pytest.mark.slow
 def test_model_out_refuses_a_folder_it_did_not_write_before_any_work(scene6: Path, tmp_path: Path) -> None:
     model = tmp_path / "MODEL"
     (model / "sparse" / "7").mkdir(parents=True)
@@ -186,6 +192,7 @@ def test_model_out_refuses_a_folder_it_did_not_write_before_any_work(scene6: Pat
     assert (model / MARKER).is_file() and (model / "sparse" / "0" / "images.bin").is_file()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["a file", "the --out csv", "a scene work folder"])
 def test_model_out_that_cannot_hold_models_is_refused_at_once(scene6: Path, tmp_path: Path, case: str) -> None:
     work, out = tmp_path / "w", tmp_path / "s.csv"
@@ -204,6 +211,7 @@ def test_model_out_that_cannot_hold_models_is_refused_at_once(scene6: Path, tmp_
     assert not (work / "synthetic" / "box-scene" / "pairs.txt").exists()
 
 
+@pytest.mark.slow
 def test_a_dataset_named_like_a_model_file_is_refused_at_once(tmp_path: Path) -> None:
     make_scene(tmp_path / "data", n_images=4, seed=0, size=(160, 120), dataset="summary.txt", scene="a")
     make_scene(tmp_path / "data", n_images=4, seed=1, size=(160, 120), dataset="summary.txt", scene="b")
@@ -239,7 +247,7 @@ def test_model_out_cleans_a_killed_runs_staging_and_keeps_line_breaks_out_of_the
 
 @pytest.mark.slow
 def test_a_full_disk_in_the_camera_check_keeps_the_grouped_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from pipeline import isolation
+    from pipeline.infra import isolation
 
     root = tmp_path / "data"
     make_scene(root, n_images=8, seed=0, size=(320, 240))
@@ -257,9 +265,9 @@ def test_a_full_disk_in_the_camera_check_keeps_the_grouped_model(tmp_path: Path,
         return original(fn, args, what, timeout, disk)
 
     monkeypatch.setattr(isolation, "run_isolated", full_on_the_second_database)
-    import pipeline.database
+    import pipeline.sfm.colmap_db
 
-    monkeypatch.setattr(pipeline.database, "run_isolated", full_on_the_second_database)
+    monkeypatch.setattr(pipeline.sfm.colmap_db, "run_isolated", full_on_the_second_database)
     summary = run(root, tmp_path / "s.csv", load_config(None, FAST), tmp_path / "w")
     (unit,) = summary.units
     assert any("database-per-image" in c for c in calls)
@@ -291,11 +299,12 @@ def test_a_photos_folder_with_a_255_byte_name_reconstructs(scene6: Path, tmp_pat
 
 # --- 8. a SIGKILL of the parent takes the COLMAP child with it -------------------------------------------------------
 
+@pytest.mark.slow
 def test_the_colmap_child_dies_with_its_parent(tmp_path: Path) -> None:
     parent = subprocess.Popen([sys.executable, "-c", textwrap.dedent("""
         import sys, time
         sys.path.insert(0, sys.argv[1])
-        from pipeline.isolation import run_isolated
+        from pipeline.infra.isolation import run_isolated
         run_isolated(time.sleep, (60,), "a long sleep")
     """), str(REPO)])
     child = None
@@ -339,6 +348,7 @@ def _hloc_files(tmp_path: Path, names: list[str], bad: str) -> tuple[Path, Path]
     return features, matches
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("bad", ["index", "nan"])
 def test_a_broken_hloc_file_names_the_file_and_the_pair(scene6: Path, tmp_path: Path, bad: str) -> None:
     names = sorted(p.name for p in scene_images(scene6).glob("*.png"))
@@ -404,6 +414,7 @@ def matched(scene6: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     return work / "synthetic" / "box-scene"
 
 
+@pytest.mark.slow
 def test_export_errors_are_one_line_with_their_exit_codes(matched: Path, tmp_path: Path) -> None:
     a_file = tmp_path / "a-file"
     a_file.write_text("x")
@@ -464,7 +475,7 @@ def test_links_and_fifos_planted_in_the_work_folder_are_neither_followed_nor_wai
     outside = tmp_path / "outside"
     outside.mkdir()
     (outside / "x.h5").write_bytes(b"mine")
-    matches = next(scene_work.glob("matches-*.h5"))
+    matches = scene_work / "matches.h5"
     matches.unlink()
     matches.with_name(matches.name + ".partial").symlink_to(outside / "x.h5")  # HDF5 would append through it
     (scene_work / "images.json").unlink()
@@ -479,7 +490,7 @@ def test_links_and_fifos_planted_in_the_work_folder_are_neither_followed_nor_wai
 
 
 def test_an_image_that_is_a_fifo_or_a_device_is_skipped(scene6: Path, tmp_path: Path) -> None:
-    from pipeline.images import ImageError, read_image
+    from pipeline.io.images import ImageError, read_image
 
     os.mkfifo(tmp_path / "fifo.png")
     (tmp_path / "zero.png").symlink_to("/dev/zero")
@@ -488,6 +499,7 @@ def test_an_image_that_is_a_fifo_or_a_device_is_skipped(scene6: Path, tmp_path: 
             read_image(tmp_path / name)
 
 
+@pytest.mark.slow
 def test_out_inside_a_scene_work_folder_is_refused(scene6: Path, tmp_path: Path) -> None:
     work = tmp_path / "w"
     proc = cli(*fast("reconstruct", "--data", str(scene6), "--work", str(work), "--out",

@@ -14,13 +14,13 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
 from pipeline.imc2025 import IMC2025_COLUMNS, OUTLIERS, cluster_models, detect_imc2025, graph_components
 from pipeline.imc2025.picture import draw_cluster_graph, draw_dataset_graph
-from pipeline.imc2025.run import dataset_config
 from pipeline.imc2025.submission import NAN_ROTATION, NAN_TRANSLATION, submission_rows
 from pipeline.layout import LayoutError, imc2025_split
-from pipeline.pairs.similarity import pairs_from_similarity
+from pipeline.metrics.evaluate import evaluate
+from pipeline.pairing.similarity import pairs_from_similarity
+from pipeline.run.datasets import dataset_config
 from pipeline.synth import make_imc2025
 
 FAST = ["--config", "configs/fast_cpu.yaml", "--matcher", "sift",

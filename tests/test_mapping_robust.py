@@ -12,16 +12,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import database, mapping
-from pipeline.cache import done_info
-from pipeline.cameras import camera_groups, camera_priors
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
-from pipeline.images import ImageInfo, read_survey
 from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches
+from pipeline.io.models import poses_by_name
 from pipeline.io.pairs_file import read_pairs
+from pipeline.io.survey import ImageInfo, read_survey
 from pipeline.io.verified_h5 import read_verified
-from pipeline.runner import run
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
+from pipeline.sfm import colmap_db as database
+from pipeline.sfm import mapper as mapping
+from pipeline.sfm.cameras import camera_groups, camera_priors
+from pipeline.stages.cache import done_info
 from pipeline.synth import make_scene
 
 FAST = ["matcher.name=sift", "matcher.sift.max_size=640", "matcher.sift.max_keypoints=2000"]
@@ -124,7 +126,7 @@ def _max_relative_rotation_error(rec, labels: Path) -> float:
     """Largest angle (degrees) between a model's and the ground truth's relative rotations, over image pairs."""
     gt = {Path(r.image_path).name: np.array([float(v) for v in r.rotation_matrix.split(";")]).reshape(3, 3)
           for r in pd.read_csv(labels).itertuples()}
-    poses = mapping.poses_by_name(rec)
+    poses = poses_by_name(rec)
     names = sorted(poses)
     worst = 0.0
     for i, a in enumerate(names):
@@ -151,9 +153,9 @@ def test_models_split_by_a_weak_link_are_merged(verified_scene: Path, tmp_path: 
     assert _max_relative_rotation_error(merged[0], labels) < 1.0
     # A second run gives the same merged model (seeded alignment, one-thread adjustment).
     again = mapping.run({**conf, "merge_models": True}, 0, db, images, tmp_path / "again")
-    assert mapping.poses_by_name(again[0]).keys() == mapping.poses_by_name(merged[0]).keys()
-    for name, (R, t) in mapping.poses_by_name(again[0]).items():
-        assert np.array_equal(R, mapping.poses_by_name(merged[0])[name][0]) and np.array_equal(t, mapping.poses_by_name(merged[0])[name][1])
+    assert poses_by_name(again[0]).keys() == poses_by_name(merged[0]).keys()
+    for name, (R, t) in poses_by_name(again[0]).items():
+        assert np.array_equal(R, poses_by_name(merged[0])[name][0]) and np.array_equal(t, poses_by_name(merged[0])[name][1])
 
 
 @pytest.mark.slow
@@ -188,7 +190,7 @@ def test_the_relaxed_pass_registers_through_wrong_links(verified_scene: Path, tm
 def test_a_failed_merge_keeps_the_models(verified_scene: Path, tmp_path: Path, monkeypatch) -> None:
     import pycolmap
 
-    from pipeline import merging
+    from pipeline.sfm import merging
 
     names = sorted(read_survey(verified_scene / "w/synthetic/box-scene/images.json"))
     part = set(names[:5])

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 
-from pipeline.geometry import fit_sim3, ransac_sim3
-from pipeline.merging import _combined, correspondences
+from pipeline.sfm.geometry import fit_sim3, ransac_sim3
+from pipeline.sfm.merging import _combined, correspondences
 
 
 def _random_sim3(rng: np.random.Generator) -> tuple[float, np.ndarray, np.ndarray]:

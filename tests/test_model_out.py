@@ -12,9 +12,9 @@ import pycolmap
 import pytest
 
 from pipeline.cli import main
-from pipeline.model_out import write_model, write_models
+from pipeline.outputs.model_out import write_model, write_models
+from pipeline.outputs.viewer_html import viewer_data
 from pipeline.synth import make_scene
-from pipeline.viewer_html import viewer_data
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 

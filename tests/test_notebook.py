@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from nbclient import NotebookClient
 
-from pipeline.evaluate import evaluate
+from pipeline.metrics.evaluate import evaluate
+from pipeline.outputs.visualize import camera_centres, plot_cameras, top_down_basis
 from pipeline.synth import load_scene, make_scene
-from pipeline.visualize import camera_centres, plot_cameras, top_down_basis
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
 
@@ -245,7 +245,7 @@ def test_a_budget_smaller_than_the_work_ends_in_time_with_every_row(tmp_path: Pa
 def test_the_demo_cell_matches_a_bounded_few_pairs(kaggle: Path, tmp_path: Path, max_pairs: int) -> None:
     from pipeline.io.pairs_file import exhaustive_pairs, write_pairs
     from pipeline.matchers import load_matcher
-    from pipeline.visualize import preview_pair
+    from pipeline.outputs.visualize import preview_pair
 
     images = kaggle / "synth" / "train" / "synthetic" / "box-scene" / "images"
     names = sorted(p.name for p in images.glob("*.png"))

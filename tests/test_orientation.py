@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
-from pipeline.images import upright, upright_to_stored
-from pipeline.orientation import detect, relative_turns, solve_turns
-from pipeline.runner import run
+from pipeline.io.images import upright, upright_to_stored
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
+from pipeline.stages.orientation import detect, relative_turns, solve_turns
 from pipeline.synth import make_scene
 
 FAST = ["matcher.name=sift", "matcher.sift.max_keypoints=2000", "matcher.sift.max_size=640", "mapping.num_threads=1"]
@@ -52,6 +52,7 @@ def test_upright_and_back_are_exact(degrees: int) -> None:
     assert np.array_equal(stored[mapped[:, 1].astype(int), mapped[:, 0].astype(int)], np.arange(1, 21))
 
 
+@pytest.mark.slow
 def test_detection_finds_every_turned_view_and_no_other(tmp_path: Path) -> None:
     turned = make_scene(tmp_path / "t", n_images=12, seed=2, size=(320, 240), rotate_views=0.4)
     plain = make_scene(tmp_path / "p", n_images=8, seed=3, size=(320, 240))

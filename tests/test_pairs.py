@@ -19,9 +19,9 @@ import pytest
 from pipeline.config import defaults, load_config
 from pipeline.io.pairs_file import read_pairs, write_pairs
 from pipeline.matchers import topicfm as topicfm_matcher
-from pipeline.pairs import pairs_from_similarity, select_pairs
-from pipeline.pairs.prematch import prematch_pairs
-from pipeline.runner import run
+from pipeline.pairing import pairs_from_similarity, select_pairs
+from pipeline.pairing.prematch import prematch_pairs
+from pipeline.run.runner import run
 from pipeline.synth import SynthScene, covisible_pairs, make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
@@ -204,7 +204,7 @@ def test_topics_pairs_images_sharing_topics(arc, tmp_path: Path, monkeypatch: py
 def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.LogCaptureFixture) -> None:
     scene, _ = arc
     names = scene.names[:21]
-    with caplog.at_level(logging.WARNING, logger="pipeline.pairs"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.pairing"):
         pairs, counts = select_pairs(
             scene.image_dir, names, pairs_conf("strategies=[topics,retrieval]"),
             {**defaults("matcher.topicfm"), "weights": "missing.ckpt"}
@@ -215,7 +215,7 @@ def test_topics_without_weights_is_skipped_with_a_warning(arc, caplog: pytest.Lo
 
 def test_topics_and_the_matcher_agree_on_where_topicfm_comes_from(tmp_path: Path) -> None:
     from pipeline.matchers.provider import MatcherProvider, topicfm_source
-    from pipeline.pairs.topics import topicfm_available
+    from pipeline.pairing.topics import topicfm_available
 
     present = tmp_path / "w.ckpt"
     present.write_bytes(b"x")

@@ -12,11 +12,12 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import budget as budget_module
-from pipeline import database, match_pairs, verification
-from pipeline.budget import MAPPING_FLOOR_S, MIN_MAPPING_S, BudgetError, Deadline, TimeBudget, budget_seconds
 from pipeline.config import load_config
-from pipeline.runner import run
+from pipeline.infra import deadline as deadline_module
+from pipeline.infra.deadline import MAPPING_FLOOR_S, MIN_MAPPING_S, Deadline
+from pipeline.run.budget import BudgetError, TimeBudget, budget_seconds
+from pipeline.run.runner import run
+from pipeline.stages import database, matches, verification
 from pipeline.synth import make_scene
 from tests.cli_helpers import IDENTITY, cli, registered_rows, scene_images
 
@@ -82,8 +83,8 @@ def _rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-WHERE = {"matches": (match_pairs, "match_pair"), "verification": (verification, "estimate_fundamental"),
-         "database": (database, "run")}  # the call each stage makes per unit of its work
+WHERE = {"matches": (matches, "match_pair"), "verification": (verification, "estimate_fundamental"),
+         "database": (database, "build_database")}  # the call each stage makes per unit of its work
 
 
 def tick(monkeypatch: pytest.MonkeyPatch, module: object, name: str, clock: Clock, seconds: float) -> None:
@@ -111,6 +112,7 @@ def _run_out(scene: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, where
     return summary, out
 
 
+@pytest.mark.slow
 def test_out_of_time_before_the_scene_gives_fallback_rows_not_an_exception(scene: Path, tmp_path: Path,
                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     summary, out = _run_out(scene, tmp_path, monkeypatch, "pairs", 0.0)
@@ -152,13 +154,13 @@ def test_out_of_time_while_verifying_maps_the_pairs_verified(scene: Path, tmp_pa
 def test_out_of_time_before_mapping_still_maps_for_the_floor_and_writes_the_rows(scene: Path, tmp_path: Path,
                                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     given = []
-    original = budget_module.Deadline.mapping_seconds
+    original = deadline_module.Deadline.mapping_seconds
 
     def recorded(self: Deadline) -> float:
         given.append(original(self))
         return given[-1]
 
-    monkeypatch.setattr(budget_module.Deadline, "mapping_seconds", recorded)
+    monkeypatch.setattr(deadline_module.Deadline, "mapping_seconds", recorded)
     summary, out = _run_out(scene, tmp_path, monkeypatch, "database", 1000.0)
     (unit,) = summary.units
     assert given and math.isclose(given[0], MAPPING_FLOOR_S)  # long past the end: the floor
@@ -175,7 +177,7 @@ def test_an_imc2025_dataset_out_of_time_while_matching_writes_every_row(tmp_path
     make_imc2025(tmp_path / "data", n_scenes=2, n_distractors=2, images_per_scene=6, seed=0, size=(320, 240),
                  sample_submission=True)
     clock = Clock()
-    tick(monkeypatch, match_pairs, "match_pair", clock, 5.0)
+    tick(monkeypatch, matches, "match_pair", clock, 5.0)
     budget = TimeBudget(100.0, {}, reserve_seconds=0.0, clock=clock)
     out = tmp_path / "submission.csv"
     summary = run(tmp_path / "data", out, load_config(None, FAST), tmp_path / "work", budget=budget)
@@ -208,7 +210,7 @@ def test_a_rerun_cut_short_keeps_the_earlier_rows_when_they_register_more(scene:
     before = registered_rows(out)
     assert len(before) == N_IMAGES
     clock = Clock()
-    tick(monkeypatch, match_pairs, "match_pair", clock, 25.0)
+    tick(monkeypatch, matches, "match_pair", clock, 25.0)
     budget = TimeBudget(100.0, {"synthetic/box-scene": N_IMAGES}, reserve_seconds=0.0, clock=clock)
     summary = run(scene, out, load_config(None, FAST), tmp_path / "work", budget=budget, fresh=True)
     (unit,) = summary.units

@@ -10,11 +10,11 @@ import numpy as np
 import pycolmap
 import pytest
 
-from pipeline import principal_point
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
-from pipeline.mapping import load_models
-from pipeline.runner import run
+from pipeline.io.models import load_models
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
+from pipeline.sfm import principal_point
 from pipeline.synth import make_scene
 from pipeline.synth.geometry import look_at
 
@@ -102,6 +102,7 @@ def test_per_image_cameras_and_small_groups_are_not_touched() -> None:
     assert principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3) == (rec, [])
 
 
+@pytest.mark.slow
 def test_only_the_determined_camera_of_two_is_refined() -> None:
     rec, truth = _model(focal_factor=1.1, extra=(5.0, 6))
     refined, decisions = principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3)

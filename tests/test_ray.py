@@ -6,18 +6,24 @@ from __future__ import annotations
 import collections
 import itertools
 import logging
+import os
+import re
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
-from pipeline import match_pairs, ray_matching
 from pipeline.config import load_config
 from pipeline.io.matches_h5 import MATCH_KEYS, MatchesWriter
 from pipeline.matchers.provider import MatcherProvider
-from pipeline.runner import run
+from pipeline.run.runner import run
+from pipeline.stages.matches import match_locally
 from pipeline.synth import make_scene
+
+ray = pytest.importorskip("ray")
+from pipeline.ray import actors  # noqa: E402
+from pipeline.ray import matching as ray_matching  # noqa: E402
 
 pytestmark = pytest.mark.timeout(420)  # never hang: a local Ray instance + two reconstructions at most
 
@@ -33,7 +39,7 @@ def config(*more: str) -> dict:
 def ray_session():
     """The tests share one local Ray instance (started by the first ray run); it is shut down at the end."""
     yield
-    ray_matching.shutdown()
+    actors.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +59,7 @@ def local_run(scene8: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def matches_file(work: Path) -> Path:
-    (path,) = (work / "work" / "synthetic" / "box-scene").glob("matches-*.h5")
-    return path
+    return work / "work" / "synthetic" / "box-scene" / "matches.h5"
 
 
 def read_all(path: Path) -> dict[tuple[str, str], dict[str, np.ndarray]]:
@@ -83,7 +88,6 @@ def test_ray_executor_gives_the_local_submission_byte_for_byte(scene8: Path, loc
     summary = run(scene8, tmp_path / "sub.csv", config(*RAY), tmp_path / "work")
     scene = summary.scenes[0]
     assert scene.error is None and scene.registered == 8 and scene.pairs_matched == 28
-    assert matches_file(tmp_path).name == matches_file(local_run).name  # same cache signature, same file
     assert_same_matches(matches_file(tmp_path), matches_file(local_run))
     assert (tmp_path / "sub.csv").read_bytes() == (local_run / "sub.csv").read_bytes()
 
@@ -92,7 +96,20 @@ def test_ray_executor_gives_the_local_submission_byte_for_byte(scene8: Path, loc
 def test_a_killed_actor_loses_no_pair_and_writes_none_twice(scene8: Path, local_run: Path, tmp_path: Path,
                                                               monkeypatch: pytest.MonkeyPatch,
                                                               caplog: pytest.LogCaptureFixture) -> None:
-    monkeypatch.setenv(ray_matching.TEST_EXIT_ENV, "4")  # the first actor os._exit()s on its 4th pair
+    marker = tmp_path / "died"
+
+    class DyingWorker(actors.PairWorker):  # defined here, so Ray ships it by value to the worker processes
+        """The first actor to reach its 4th pair exits its process, once (a crash, an OOM kill or a lost node, as
+        the dispatcher sees it)."""
+
+        def match(self, a: str, b: str, blobs: list | None = None) -> tuple[bool, object]:
+            if self.calls >= 3 and not marker.exists():
+                marker.touch()
+                os._exit(1)
+            return super().match(a, b, blobs)
+
+    actors.stop_actors()  # a new pool, of dying workers
+    monkeypatch.setattr(actors, "RemoteWorker", ray.remote(DyingWorker))
     writes: collections.Counter = collections.Counter()
     original = MatchesWriter.write
 
@@ -101,9 +118,9 @@ def test_a_killed_actor_loses_no_pair_and_writes_none_twice(scene8: Path, local_
         return original(self, a, b, matches, identity)
 
     monkeypatch.setattr(MatchesWriter, "write", counting_write)
-    with caplog.at_level(logging.WARNING, logger="pipeline.ray_matching"):
+    with caplog.at_level(logging.WARNING, logger="pipeline.ray.matching"):
         summary = run(scene8, tmp_path / "sub.csv", config(*RAY), tmp_path / "work")
-    assert "matcher worker 0 died" in caplog.text  # the crash did happen and was handled
+    assert re.search(r"matcher worker \d died", caplog.text)  # the crash did happen and was handled
     assert summary.scenes[0].pairs_matched == 28
     assert len(writes) == 28 and set(writes.values()) == {1}, writes
     assert_same_matches(matches_file(tmp_path), matches_file(local_run))
@@ -122,7 +139,7 @@ def test_an_interrupted_ray_run_resumes_exactly_and_across_executors(scene8: Pat
     image_dir, pairs, conf = _scene_inputs(scene8)
     matcher = MatcherProvider(conf).get()
     identities = {n: f"id-{n}" for p in pairs for n in p}
-    out = tmp_path / match_pairs.output_name(matcher)
+    out = tmp_path / "matches.h5"
     original, calls = MatchesWriter.write, []
 
     def interrupted_write(self, a, b, matches, identity=None):
@@ -138,7 +155,7 @@ def test_an_interrupted_ray_run_resumes_exactly_and_across_executors(scene8: Pat
     assert not out.exists() and out.with_name(out.name + ".partial").exists()
     # the local executor picks up the Ray run's partial file (its 6 pairs, in completion order, plus 4 more)...
     subset = calls + [p for p in pairs if p not in calls][:4]
-    assert match_pairs.run(matcher, image_dir, subset, out, identities) == {"matched": 4, "failed": 0, "resumed": 6, "skipped": 0}
+    assert match_locally(matcher, image_dir, subset, out, identities) == {"matched": 4, "failed": 0, "resumed": 6, "skipped": 0}
     # ...and the Ray executor the local one's, shipping the image bytes through the object store this time
     counts = ray_matching.run(conf["matcher"], image_dir, pairs, out, identities,
                               {**conf["run"]["ray"], "ship_images": True}, signature=matcher.signature())
@@ -155,7 +172,7 @@ def test_an_unreadable_image_fails_its_pairs_as_locally(scene8: Path, tmp_path: 
     for p in image_dir.iterdir():
         (broken / p.name).write_bytes(p.read_bytes())
     (broken / "0003.png").write_bytes(b"not a png")
-    local = match_pairs.run(matcher, broken, pairs, tmp_path / "local.h5")
+    local = match_locally(matcher, broken, pairs, tmp_path / "local.h5")
     remote = ray_matching.run(conf["matcher"], broken, pairs, tmp_path / "ray.h5", None, conf["run"]["ray"],
                               signature=matcher.signature())
     assert local == remote == {"matched": 21, "failed": 7, "resumed": 0, "skipped": 0}

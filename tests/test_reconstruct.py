@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
-from pipeline.runner import run
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
@@ -59,7 +59,7 @@ def test_every_stage_leaves_its_file(full_run) -> None:
     work = out.parent / "work" / "synthetic" / "box-scene"
     for name in ("images.json", "pairs.txt", "keypoints.h5", "verified.h5", "database.db", "sparse/0/images.bin"):
         assert (work / name).exists(), name
-    assert len(list(work.glob("matches-sift-*.h5"))) == 1
+    assert (work / "matches.h5").is_file()
     assert (out.parent / "work" / "config.yaml").exists()
     assert (out.parent / "work" / "summary.json").exists()
 
@@ -70,7 +70,7 @@ def test_resume_after_matching_gives_same_submission_without_rematching(synth_ro
     first = run(synth_root, out, fast_config(), work=work, stop_after="matches")
     assert first.scenes[0].status["matches"] == "computed"
     assert first.scenes[0].registered == 0
-    (matches_file,) = (work / "synthetic" / "box-scene").glob("matches-*.h5")
+    matches_file = work / "synthetic" / "box-scene" / "matches.h5"
     mtime = matches_file.stat().st_mtime_ns
     second = run(synth_root, out, fast_config(), work=work)
     assert second.scenes[0].status["matches"] == "cached"
@@ -136,7 +136,7 @@ def test_missing_topicfm_weights_fall_back_to_sift_loudly(synth_root: Path, tmp_
     assert summary.matcher == "sift"
     assert str(missing) in summary.matcher_fallback and "matcher.topicfm.weights" in summary.matcher_fallback
     assert sum(str(missing) in r.message for r in caplog.records if r.levelname == "WARNING") == 1
-    assert list((tmp_path / "work" / "synthetic" / "box-scene").glob("matches-sift-*.h5"))
+    assert (tmp_path / "work" / "synthetic" / "box-scene" / "matches.h5").is_file()
     import json
 
     recorded = json.loads((tmp_path / "work" / "summary.json").read_text())

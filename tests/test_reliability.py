@@ -19,7 +19,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import load_config
-from pipeline.runner import run
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 from tests.cli_helpers import REPO, cli, copy_data, registered_rows, scene_images
 
@@ -63,6 +63,7 @@ def test_any_file_name_works_in_every_stage(scene8: Path, tmp_path: Path) -> Non
     ("verification.threshold_px=-1", "verification.threshold_px=-1.0"),
     ("matcher.sift.max_keypoints=-5", "matcher.sift.max_keypoints=-5"),
 ])
+@pytest.mark.slow
 def test_bad_config_values_stop_before_any_work(override: str, named: str, scene8: Path, tmp_path: Path) -> None:
     proc = cli("reconstruct", "--data", str(scene8), "--out", str(tmp_path / "s.csv"), "--work", str(tmp_path / "w"),
                "--set", override)
@@ -164,7 +165,7 @@ def test_ctrl_c_in_a_rerun_keeps_every_earlier_row_and_says_how_to_resume(scene8
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(REPO)})
     scene_work = work / "synthetic" / "box-scene"
-    _wait_for(lambda: any(scene_work.glob("matches-*.h5.partial")) or proc.poll() is not None)
+    _wait_for(lambda: (scene_work / "matches.h5.partial").exists() or proc.poll() is not None)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
@@ -191,6 +192,7 @@ def test_a_failing_scene_keeps_its_earlier_rows(scene8: Path, tmp_path: Path) ->
     assert fresh.scenes[0].kept_previous == 8 and registered_rows(out) == before
 
 
+@pytest.mark.slow
 def test_work_is_a_file_and_unwritable_out_are_one_line(scene8: Path, tmp_path: Path) -> None:
     (tmp_path / "afile").write_text("x")
     proc = cli("reconstruct", "--data", str(scene8), "--out", str(tmp_path / "s.csv"), "--work", str(tmp_path / "afile"))
@@ -231,6 +233,7 @@ def test_a_full_disk_is_one_line_exit_1_no_segfault_and_no_lost_rows(where: str,
     assert not [p for p in disk.rglob(".*") if p.is_file() and not p.name.endswith(".lock")]  # no temporaries left (locks stay)
 
 
+@pytest.mark.slow
 def test_read_only_out_folder_is_one_line(scene8: Path, tmp_path: Path, mounts) -> None:
     disk = tmp_path / "ro"
     _mount_tmpfs(disk, "1m", readonly=True)
@@ -306,8 +309,8 @@ def test_a_rerun_of_some_scenes_keeps_the_other_scenes_rows(tmp_path: Path) -> N
 @pytest.mark.slow
 def test_pairs_that_failed_to_match_are_retried_by_the_next_run(scene8: Path, tmp_path: Path,
                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
-    from pipeline import match_pairs
-    from pipeline.images import ImageError, read_image
+    from pipeline.io.images import ImageError, read_image
+    from pipeline.matchers import pair_matching
 
     root = copy_data(scene8, tmp_path)
     broken = sorted(scene_images(root).glob("*.png"))[3].name
@@ -317,7 +320,7 @@ def test_pairs_that_failed_to_match_are_retried_by_the_next_run(scene8: Path, tm
             raise ImageError(f"{path}: cannot decode image (simulated)")
         return read_image(path, grayscale)
 
-    monkeypatch.setattr(match_pairs, "read_image", flaky)
+    monkeypatch.setattr(pair_matching, "read_image", flaky)
     first = run(root, tmp_path / "s.csv", fast_config(), tmp_path / "work").scenes[0]
     assert first.status["matches"] == "incomplete" and first.pairs_matched == 28 - 7
     monkeypatch.undo()

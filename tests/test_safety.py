@@ -25,14 +25,15 @@ import pytest
 from PIL import Image
 from PIL.TiffImagePlugin import IFDRational
 
-from pipeline import isolation, locks
-from pipeline.atomic import write_csv_atomic
-from pipeline.cameras import camera_priors
 from pipeline.config import ConfigError, load_config
-from pipeline.failures import fatal_io_error
-from pipeline.images import MAX_IMAGE_PIXELS, ImageError, read_exif, read_image, survey_images
-from pipeline.paths import UnsafePathError, check_name, inside, remove_tree
-from pipeline.runner import run
+from pipeline.infra import isolation, locks
+from pipeline.infra.failures import fatal_io_error
+from pipeline.infra.paths import UnsafePathError, check_name, inside, remove_tree
+from pipeline.io.atomic import write_csv_atomic
+from pipeline.io.images import MAX_IMAGE_PIXELS, ImageError, read_exif, read_image
+from pipeline.run.runner import run
+from pipeline.sfm.cameras import camera_priors
+from pipeline.stages.images import survey_images
 from pipeline.synth import make_scene
 from tests.cli_helpers import REPO, cli, copy_data, registered_rows, scene_images
 
@@ -85,6 +86,7 @@ def test_path_helpers_refuse_what_would_leave_the_root(tmp_path: Path) -> None:
     assert not (root / "link").exists() and (keep / "precious.txt").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dataset", ["../victim", "/abs/victim", "..", "a/../../victim"])
 @pytest.mark.parametrize("extra", [["--fresh"], ["--fresh", "--stop-after", "images"], []])
 def test_sample_rows_that_escape_are_refused_before_any_work(scene6: Path, tmp_path: Path, dataset: str,
@@ -112,6 +114,7 @@ def test_sample_rows_that_escape_are_refused_before_any_work(scene6: Path, tmp_p
 
 @pytest.mark.parametrize("column, value", [("image", "../../victim/precious.txt"), ("image", ".."),
                                            ("dataset", "../victim")])
+@pytest.mark.slow
 def test_imc2025_rows_that_escape_are_refused(tmp_path: Path, column: str, value: str) -> None:
     from pipeline.synth.imc2025 import make_imc2025
 
@@ -148,6 +151,7 @@ def test_a_symlink_in_the_work_folder_is_not_followed_out(scene6: Path, tmp_path
 
 # --- 2. one run at a time ---------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_a_second_run_on_the_same_work_or_out_stops_at_once_naming_the_holder(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     out, work = tmp_path / "s.csv", tmp_path / "work"
@@ -216,7 +220,7 @@ def test_implausible_exif_focal_lengths_are_ignored_with_a_warning(tmp_path: Pat
 
 
 def test_a_cached_survey_with_a_nan_focal_is_sanitised(tmp_path: Path) -> None:
-    from pipeline.images import ImageInfo
+    from pipeline.io.survey import ImageInfo
 
     rgb = np.random.default_rng(0).integers(0, 255, (240, 320, 3), dtype=np.uint8)
     cv2.imwrite(str(tmp_path / "a.png"), rgb)
@@ -228,7 +232,7 @@ def test_a_cached_survey_with_a_nan_focal_is_sanitised(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_a_scene_with_absurd_exif_still_maps_quickly_and_well(tmp_path: Path) -> None:
-    from pipeline.evaluate import evaluate
+    from pipeline.metrics.evaluate import evaluate
 
     scene = make_scene(tmp_path / "data", n_images=8, seed=0, size=(320, 240))
     absurd = [{"focal_mm": 5.0, "res_x": (0, 0), "unit": 2}, {"focal_mm": -5.0, "res_x": 4000.0, "unit": 2},
@@ -251,6 +255,7 @@ def test_a_scene_with_absurd_exif_still_maps_quickly_and_well(tmp_path: Path) ->
 
 @pytest.mark.parametrize("target", ["train/train_labels.csv", "train/train_thresholds.csv", "sample_submission.csv",
                                     "train/synthetic/box-scene/images/0000.png", "train/synthetic/new.jpg"])
+@pytest.mark.slow
 def test_out_that_would_replace_an_input_is_refused(scene6: Path, tmp_path: Path, target: str) -> None:
     root = copy_data(scene6, tmp_path)
     before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
@@ -260,12 +265,14 @@ def test_out_that_would_replace_an_input_is_refused(scene6: Path, tmp_path: Path
     assert not (tmp_path / "work" / "synthetic").exists()
 
 
+@pytest.mark.slow
 def test_work_inside_a_split_folder_is_refused(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     proc = cli(*fast_args(root, tmp_path / "s.csv", root / "train" / "work"))
     assert proc.returncode == 2 and "--work" in proc.stderr and "would be read as scenes" in proc.stderr
 
 
+@pytest.mark.slow
 def test_fresh_never_deletes_an_input_folder_even_from_inside_the_work_folder(tmp_path: Path) -> None:
     work = tmp_path / "work"
     data = work / "synthetic-data"  # the data inside the work folder, as with the embedded default
@@ -292,6 +299,7 @@ def _fail() -> None:
     raise OSError(errno.EACCES, "permission denied (simulated)", "/some/file")
 
 
+@pytest.mark.slow
 def test_isolated_calls_report_crashes_hangs_and_errors(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert isolation.run_isolated(_sleep, (0.0,), "a nap") == "woke"
     with pytest.raises(isolation.IsolatedCrash, match=r"a crash crashed in COLMAP \(signal SIGABRT\)"):
@@ -309,6 +317,7 @@ def test_isolated_calls_report_crashes_hangs_and_errors(tmp_path: Path, monkeypa
     assert err.value.errno == errno.ENOSPC and "writing x.db crashed" in str(err.value)
 
 
+@pytest.mark.slow
 def test_leftovers_of_a_crashed_database_write_are_removed(scene6: Path, tmp_path: Path) -> None:
     out, work = tmp_path / "s.csv", tmp_path / "work"
     run(scene6, out, load_config(None, FAST), work, stop_after="verification")
@@ -394,6 +403,7 @@ def _png_claiming(path: Path, width: int, height: int) -> None:
     path.write_bytes(bytes(raw))
 
 
+@pytest.mark.slow
 def test_an_oversized_image_costs_only_its_own_row(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     giant = scene_images(root) / "giant.png"
@@ -422,7 +432,7 @@ def test_a_killed_fresh_rerun_keeps_the_previous_submission(scene6: Path, tmp_pa
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO)})
     scene_work = work / "synthetic" / "box-scene"
     t = time.time()
-    while not any(scene_work.glob("matches-*.h5.partial")) and proc.poll() is None and time.time() - t < 120:
+    while not (scene_work / "matches.h5.partial").exists() and proc.poll() is None and time.time() - t < 120:
         time.sleep(0.02)
     proc.kill()  # SIGKILL: no handler runs
     proc.wait(30)
@@ -430,6 +440,7 @@ def test_a_killed_fresh_rerun_keeps_the_previous_submission(scene6: Path, tmp_pa
     assert cli(*fast_args(root, out, work)).returncode == 0 and len(registered_rows(out)) == 6
 
 
+@pytest.mark.slow
 def test_fresh_keeps_rows_until_the_scene_is_redone(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     out, work = tmp_path / "s.csv", tmp_path / "work"
@@ -449,6 +460,7 @@ def test_every_integer_key_has_a_range() -> None:
     assert not unbounded
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("loop", [{"a.yaml": "a.yaml"}, {"a.yaml": "b.yaml", "b.yaml": "a.yaml"}])
 def test_a_base_loop_is_one_clear_error(tmp_path: Path, loop: dict) -> None:
     for name, base in loop.items():
@@ -459,6 +471,7 @@ def test_a_base_loop_is_one_clear_error(tmp_path: Path, loop: dict) -> None:
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow
 def test_a_scene_name_over_255_bytes_is_refused_naming_the_line(scene6: Path, tmp_path: Path) -> None:
     root = copy_data(scene6, tmp_path)
     long_name = "é" * 130  # 260 bytes in UTF-8
@@ -495,11 +508,11 @@ def test_a_file_name_with_a_carriage_return_runs_end_to_end(scene6: Path, tmp_pa
 # --- 14-16. Ray's temp folder, a BOM, SIGTERM --------------------------------------------------------------------
 
 def test_a_full_ray_temp_folder_is_one_line(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    ray_matching = pytest.importorskip("pipeline.ray_matching")
+    cluster = pytest.importorskip("pipeline.ray.cluster")
     monkeypatch.setenv("RAY_TMPDIR", str(tmp_path))
-    monkeypatch.setattr(ray_matching, "RAY_MIN_FREE_BYTES", 1 << 62)
+    monkeypatch.setattr(cluster, "RAY_MIN_FREE_BYTES", 1 << 62)
     with pytest.raises(OSError) as err:
-        ray_matching.connect({**ray_matching.DEFAULT_OPTIONS, "address": None})
+        cluster.connect({**load_config(None, [])["run"]["ray"], "address": None})
     message = fatal_io_error(err.value)
     assert message and str(tmp_path) in message and "Ray's temp folder has" in message
 
@@ -518,7 +531,7 @@ def test_a_sample_submission_with_a_byte_order_mark_is_read(scene6: Path, tmp_pa
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("stage, marker", [("mapping", "sparse.partial"), ("matching", "matches-*.h5.partial")])
+@pytest.mark.parametrize("stage, marker", [("mapping", "mapped.partial"), ("matching", "matches.h5.partial")])
 def test_sigterm_is_one_line_and_exit_143(scene6: Path, tmp_path: Path, stage: str, marker: str) -> None:
     root = copy_data(scene6, tmp_path)
     out, work = tmp_path / "s.csv", tmp_path / "work"
@@ -540,6 +553,7 @@ def test_sigterm_is_one_line_and_exit_143(scene6: Path, tmp_path: Path, stage: s
 
 # --- minor cases and the exit codes ------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_weights_that_are_a_folder_or_random_bytes_are_named(scene6: Path, tmp_path: Path) -> None:
     folder = tmp_path / "weights"
     folder.mkdir()
@@ -552,7 +566,7 @@ def test_weights_that_are_a_folder_or_random_bytes_are_named(scene6: Path, tmp_p
 
 
 def test_evaluate_ignores_unlabelled_rows_alike_for_every_metric(tmp_path: Path, caplog) -> None:
-    from pipeline.evaluate import evaluate
+    from pipeline.metrics.evaluate import evaluate
     from pipeline.synth.imc2025 import make_imc2025
 
     root = tmp_path / "d"
@@ -570,6 +584,7 @@ def test_evaluate_ignores_unlabelled_rows_alike_for_every_metric(tmp_path: Path,
     assert "1 dataset(s) not in the labels" in caplog.text and "not in the labels and are ignored" in caplog.text
 
 
+@pytest.mark.slow
 def test_exit_3_names_the_scenes_that_are_not_reconstructed(tmp_path: Path) -> None:
     root = tmp_path / "data"
     make_scene(root, n_images=6, seed=0, size=(320, 240), scene="good")

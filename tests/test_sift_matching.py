@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate
 from pipeline.matchers import bf16_search
 from pipeline.matchers.nn_matching import DenseSearch, _normalised, exact_matches, match_descriptors
 from pipeline.matchers.sift import SiftFeatures, SiftMatcher
-from pipeline.runner import run
+from pipeline.metrics.evaluate import evaluate
+from pipeline.run.runner import run
 from pipeline.synth import make_scene
 
 
@@ -93,6 +93,7 @@ def planted(n0: int, n1: int, seed: int, signed: bool = False) -> tuple[np.ndarr
         (3000, 2500, 4, False, True, 0.6),
     ],
 )
+@pytest.mark.slow
 def test_random_descriptors_match_reference(n0, n1, seed, signed, mutual, ratio) -> None:
     d0, d1 = planted(n0, n1, seed, signed)
     want = reference(d0, d1, ratio, mutual)
@@ -186,6 +187,7 @@ def sift_pair(request) -> tuple[SiftFeatures, SiftFeatures]:
     return f0, f1
 
 
+@pytest.mark.slow
 def test_real_sift_features_match_reference(sift_pair) -> None:
     f0, f1 = sift_pair
     want = reference(f0.descriptors, f1.descriptors)
@@ -198,6 +200,7 @@ def test_real_sift_features_match_reference(sift_pair) -> None:
     np.testing.assert_array_equal(out["keypoints1"], f1.keypoints[want[1]])
 
 
+@pytest.mark.slow
 def test_the_equality_check_has_teeth(sift_pair) -> None:
     """Plain bf16 matching (no exact re-scoring) does change matches, so equality is not luck."""
     f0, f1 = sift_pair
@@ -236,6 +239,7 @@ def test_error_bound_holds(source, sift_pair) -> None:
     assert bool((worst <= bound).all()), float((worst - bound).max())
 
 
+@pytest.mark.slow
 def test_deterministic_and_thread_independent(sift_pair) -> None:
     f0, f1 = sift_pair
     threads = torch.get_num_threads()

@@ -8,12 +8,12 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline import keypoints
 from pipeline.config import ConfigError, apply_overrides, load_config
-from pipeline.geometry import shift_fundamental
 from pipeline.io.keypoints_h5 import read_keypoints
 from pipeline.io.matches_h5 import pair_done
-from pipeline.keypoints import one_to_one
+from pipeline.sfm.geometry import shift_fundamental
+from pipeline.stages import keypoints
+from pipeline.stages.keypoints import one_to_one
 
 
 def _write_matches(path: Path, pairs: dict) -> None:
@@ -31,14 +31,14 @@ def test_merge_makes_tracks_across_pairs(tmp_path: Path) -> None:
         ("B", "C"): (np.array([[50.6, 60.9]], np.float32), np.array([[90.0, 20.0]], np.float32), np.array([0.9], np.float32)),
     }
     _write_matches(tmp_path / "m.h5", pairs)
-    keypoints.run(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
+    keypoints.merge_keypoints(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
     kps = read_keypoints(tmp_path / "k.h5")
     assert len(kps["B"]) == 1  # one keypoint for both observations: a track A-B-C
     np.testing.assert_allclose(kps["B"][0], [50.6, 60.9], atol=1e-5)  # the better-scored position
     with h5py.File(tmp_path / "k.h5") as fh:
         assert fh["matches/A/B"][()].tolist() == [[0, 0]]
         assert fh["matches/B/C"][()].tolist() == [[0, 0]]
-    keypoints.run(0.25, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
+    keypoints.merge_keypoints(0.25, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
     assert len(read_keypoints(tmp_path / "k2.h5")["B"]) == 2  # a finer grid keeps them apart
 
 
@@ -89,21 +89,21 @@ def test_pair_done_requires_complete_flag(tmp_path: Path) -> None:
 def test_exif_focal_length_becomes_the_prior(tmp_path: Path) -> None:
     from PIL import Image
 
-    from pipeline.images import exif_focal_pixels
+    from pipeline.io.images import read_exif
 
     image = Image.fromarray(np.full((300, 400, 3), 100, np.uint8))
     exif = Image.Exif()
     exif.get_ifd(0x8769)[0xA405] = 36  # FocalLengthIn35mmFilm: 36 mm -> focal = longest side
     image.save(tmp_path / "with.jpg", exif=exif)
     image.save(tmp_path / "without.jpg")
-    assert exif_focal_pixels(tmp_path / "with.jpg", 400, 300) == pytest.approx(400.0)
-    assert exif_focal_pixels(tmp_path / "without.jpg", 400, 300) is None
+    assert read_exif(tmp_path / "with.jpg", 400, 300).focal_px == pytest.approx(400.0)
+    assert read_exif(tmp_path / "without.jpg", 400, 300).focal_px is None
 
 
 def test_sixteen_bit_and_rgba_images_read_as_full_range_uint8(tmp_path: Path) -> None:
     import cv2
 
-    from pipeline.images import read_image
+    from pipeline.io.images import read_image
 
     ramp = (np.arange(64 * 64).reshape(64, 64) % 4096).astype(np.uint16)  # 12-bit data in 16-bit PNG
     cv2.imwrite(str(tmp_path / "deep.png"), ramp)
@@ -122,7 +122,7 @@ def test_exact_merging_for_detector_keypoints(tmp_path: Path) -> None:
                      np.array([0.5, 0.4], np.float32)),
     }
     _write_matches(tmp_path / "m.h5", pairs)
-    info = keypoints.run(None, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
+    info = keypoints.merge_keypoints(None, tmp_path / "m.h5", list(pairs), tmp_path / "k.h5")
     assert info == {"keypoints": 4, "matches": 2}  # 0.5 px apart: kept apart without a grid
-    keypoints.run(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
+    keypoints.merge_keypoints(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
     assert len(read_keypoints(tmp_path / "k2.h5")["A"]) == 1

@@ -14,7 +14,7 @@ import pytest
 
 from pipeline import synth
 from pipeline.cli import main as pipeline_main
-from pipeline.paths import MARKER
+from pipeline.infra.paths import MARKER
 
 # The column lists of the shared IMC2023 train files (../shared/data/imc/train), hardcoded on purpose.
 IMC_LABEL_COLUMNS = ["dataset", "scene", "image_path", "rotation_matrix", "translation_vector"]
@@ -126,6 +126,7 @@ def _reconstruct(scene: synth.SynthScene, work: Path) -> dict[int, pycolmap.Reco
     return pycolmap.incremental_mapping(str(db_path), str(scene.image_dir), str(work / "sparse"), options)
 
 
+@pytest.mark.slow
 def test_layout_and_csv_columns(scene12: synth.SynthScene) -> None:
     train = scene12.root / "train"
     images = sorted((train / "synthetic" / "box-scene" / "images").glob("*.png"))
@@ -271,6 +272,7 @@ def test_scene_is_fully_reconstructable(scene12: synth.SynthScene, tmp_path: Pat
     assert max(errors) < 1.0
 
 
+@pytest.mark.slow
 def test_covisible_pairs(tmp_path: Path) -> None:
     scene = synth.make_scene(tmp_path, n_images=24, size=(320, 240))
     overlap = {(a, b): c for a, b, c in synth.covisible_pairs(scene, min_overlap=0.0)}
@@ -305,6 +307,7 @@ def _gradient_energy(path: Path, plane_id: np.ndarray) -> float:
     return float(np.mean((gx**2 + gy**2)[inside]))
 
 
+@pytest.mark.slow
 def test_low_texture_has_little_gradient_energy(plain320: synth.SynthScene, tmp_path: Path) -> None:
     low = synth.make_scene(tmp_path, n_images=3, size=(320, 240), texture="low")
     for name in ("0000.png", "0002.png"):
@@ -319,6 +322,7 @@ def test_low_texture_has_little_gradient_energy(plain320: synth.SynthScene, tmp_
         synth.make_scene(tmp_path, n_images=2, size=(64, 48), texture="none")
 
 
+@pytest.mark.slow
 def test_rotated_views_are_rot90_of_upright_views_with_rolled_poses(plain320: synth.SynthScene,
                                                                       tmp_path: Path) -> None:
     rotations = {"0000.png": 90, "0001.png": 180, "0002.png": 270}
@@ -357,6 +361,7 @@ def test_rotated_views_are_rot90_of_upright_views_with_rolled_poses(plain320: sy
     assert synth.geometry.choose_rotations(0.5, 8, np.random.default_rng(0)) == some
 
 
+@pytest.mark.slow
 def test_two_intrinsics_groups_from_the_command_line(tmp_path: Path) -> None:
     assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "4", "--size", "96x64", "--cameras", "2"]) == 0
     _, calib = _read_csv(tmp_path / "train" / "calibration.csv")
@@ -373,6 +378,7 @@ def _azimuth_steps(scene_or_views: list[np.ndarray]) -> np.ndarray:
     return (np.diff(azimuths) + 180) % 360 - 180
 
 
+@pytest.mark.slow
 def test_wide_baseline_arc(tmp_path: Path) -> None:
     assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "5", "--size", "96x64", "--wide-baseline"]) == 0
     scene = synth.load_scene(tmp_path)
@@ -385,6 +391,7 @@ def test_wide_baseline_arc(tmp_path: Path) -> None:
         assert abs(np.mean(steps)) == pytest.approx(step, rel=0.12)
 
 
+@pytest.mark.slow
 def test_gap_between_the_two_halves_of_the_arc(tmp_path: Path) -> None:
     assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "6", "--size", "96x64", "--gap", "60"]) == 0
     scene = synth.load_scene(tmp_path)
@@ -398,6 +405,7 @@ def test_gap_between_the_two_halves_of_the_arc(tmp_path: Path) -> None:
         synth.geometry.design_scene((0,), 48, (96, 64), gap_deg=20.0)  # a full ring has no halves
 
 
+@pytest.mark.slow
 def test_off_centre_principal_point_and_narrow_field_from_the_command_line(tmp_path: Path) -> None:
     assert pipeline_main(["synth", "--out", str(tmp_path), "--images", "4", "--size", "96x64",
                           "--principal-offset", "0.05,-0.1", "--focal-scale", "2"]) == 0
@@ -427,6 +435,7 @@ def test_many_views_cover_a_full_ring() -> None:
 # IMC2025 dataset
 
 
+@pytest.mark.slow
 def test_imc2025_dataset(tmp_path: Path) -> None:
     options = {"n_scenes": 2, "n_distractors": 3, "images_per_scene": 4, "size": (160, 120), "seed": 3}
     data = synth.make_imc2025(tmp_path / "one", sample_submission=True, **options)

@@ -14,13 +14,14 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-from pipeline import hardware
+from pipeline.infra import hardware
 from pipeline.matchers import load_matcher
 from pipeline.matchers.topicfm import network_size
 from pipeline.topicfm import CheckpointMismatchError, WeightsNotFoundError, load_topicfm, save_topic_picture
 from pipeline.topicfm.coarse_matching import chunked_mutual_matches, dual_softmax_matrix, matches_from_matrix
 from pipeline.topicfm.fine_matching import crop_windows, windows_from_padded
 from pipeline.topicfm.model import TopicFM, default_conf, expected_state_dict_shapes
+from tests.hardware_helpers import forced
 
 VARIANTS = ("fast", "plus")
 
@@ -169,6 +170,7 @@ def _texture(width: int, height: int, seed: int = 0) -> np.ndarray:
     return cv2.resize(small, (width, height), interpolation=cv2.INTER_CUBIC)
 
 
+@pytest.mark.slow
 def test_identical_copy_at_odd_size_matches_in_place(topicfm_fixtures: Path) -> None:
     matcher = load_matcher(
         "topicfm", weights=str(_small_weights(topicfm_fixtures, "fast")), variant="fast", max_size=1472,
@@ -377,6 +379,7 @@ def test_bf16_agrees_with_fp32_on_fixture(topicfm_fixtures: Path, manifest: dict
     assert out["mkpts0_f"].dtype == torch.float32 and out["mconf"].dtype == torch.float32
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_topic_maps_only_when_asked(topicfm_fixtures: Path, manifest: dict, variant: str) -> None:
     model, io = _fixture_model(topicfm_fixtures, manifest, variant)
@@ -395,17 +398,17 @@ def test_precision_setting(topicfm_fixtures: Path) -> None:
     amx = hardware.CpuInfo("test Xeon", frozenset({"avx2", "avx512f", "avx512_bf16", "amx_bf16"}))
     avx2 = hardware.CpuInfo("test EPYC", frozenset({"avx2"}))
     t4 = hardware.CudaInfo("Tesla T4", (7, 5), 15.0)
-    with hardware.forced(cpu=amx, bf16_convolution=True):
+    with forced(cpu=amx, bf16_convolution=True):
         assert hardware.topicfm_precision("auto", "cpu")[0] == "bf16"
-    with hardware.forced(cpu=avx2, bf16_convolution=True):
+    with forced(cpu=avx2, bf16_convolution=True):
         assert hardware.topicfm_precision("auto", "cpu") == ("fp32", "no native bf16 products on this CPU (AVX2)")
-    with hardware.forced(cuda=t4):
+    with forced(cuda=t4):
         assert hardware.topicfm_precision("auto", "cuda")[0] == "fp16"
         assert hardware.topicfm_precision("fp32", "cuda")[0] == "fp32"
-    with hardware.forced(cpu=avx2, bf16_convolution=True):
+    with forced(cpu=avx2, bf16_convolution=True):
         assert hardware.topicfm_precision("bf16", "cpu")[0] == "bf16"  # asked for: runs, emulated
     weights = str(_small_weights(topicfm_fixtures, "fast"))
-    with hardware.forced(fused_conv_gelu=False, bf16_convolution=True):
+    with forced(fused_conv_gelu=False, bf16_convolution=True):
         fp32 = load_matcher("topicfm", weights=weights, device="cpu", precision="fp32")
         bf16 = load_matcher("topicfm", weights=weights, device="cpu", precision="bf16")
     assert fp32.signature()["precision"] == "fp32" and bf16.signature()["precision"] == "bf16"

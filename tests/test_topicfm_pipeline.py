@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
-from pipeline.runner import run
+from pipeline.run.runner import run
+from pipeline.stages import STAGES
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
@@ -27,9 +28,9 @@ def test_topicfm_runs_every_stage_with_original_pixel_keypoints(topicfm_fixtures
     assert summary.matcher == "topicfm" and summary.matcher_fallback is None
     (res,) = summary.scenes
     assert res.error is None and res.pairs == 6 and res.pairs_matched == 6
-    assert set(res.status) == {"pairs", "orientation", "matches", "keypoints", "verification", "database", "mapping"}
+    assert set(res.status) == set(STAGES)
     work = tmp_path / "work" / "synthetic" / "box-scene"
-    (matches,) = work.glob("matches-topicfm-*.h5")
+    matches = work / "matches.h5"
     w, h = scene.size
     n = 0
     with h5py.File(matches) as fh:

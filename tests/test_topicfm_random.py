@@ -7,6 +7,7 @@ import numpy as np
 from pipeline.config import defaults
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import FeatureMatcher, Matcher
+from tests.hardware_helpers import forced
 
 
 def _texture(h: int, w: int, seed: int) -> np.ndarray:
@@ -40,7 +41,7 @@ def test_fused_conv_gelu_equals_conv_then_gelu(monkeypatch) -> None:
     import torch.nn.functional as F
 
     import pipeline.topicfm.backbone as backbone
-    from pipeline import hardware
+    from pipeline.infra import hardware
 
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(1, 16, 24, 30, generator=gen).contiguous(memory_format=torch.channels_last)
@@ -54,11 +55,11 @@ def test_fused_conv_gelu_equals_conv_then_gelu(monkeypatch) -> None:
         if hardware.bf16_convolution_runs():
             # follows the autocast like F.conv2d: fused where oneDNN runs bf16 here, the plain path elsewhere
             for fused in (True, False) if hardware.fused_conv_gelu_runs(torch.bfloat16) else (False,):
-                with hardware.forced(fused_conv_gelu=fused), torch.autocast("cpu", dtype=torch.bfloat16):
+                with forced(fused_conv_gelu=fused), torch.autocast("cpu", dtype=torch.bfloat16):
                     low = backbone.conv_gelu(x, w, b, stride, pad)
                 assert low.dtype == torch.bfloat16
                 torch.testing.assert_close(low.float(), expected, atol=0.05, rtol=0.02)
-    with hardware.forced(fused_conv_gelu=False):  # a dtype oneDNN refuses here: plain path, same values
+    with forced(fused_conv_gelu=False):  # a dtype oneDNN refuses here: plain path, same values
         torch.testing.assert_close(backbone.conv_gelu(x, w, b, (1, 1), (1, 1)), F.gelu(F.conv2d(x, w, b, 1, 1)))
     monkeypatch.setattr(backbone, "_CONV_GELU", None)  # a build without the fused op: plain path, same values
     torch.testing.assert_close(backbone.conv_gelu(x, w, b, (1, 1), (1, 1)), F.gelu(F.conv2d(x, w, b, 1, 1)))

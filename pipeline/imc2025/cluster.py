@@ -11,10 +11,10 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
-from pipeline.disjoint_sets import DisjointSets
-from pipeline.geometry import Pose
 from pipeline.io.pairs_file import Pair
 from pipeline.metrics.imc2025 import OUTLIERS
+from pipeline.sfm.disjoint_sets import DisjointSets
+from pipeline.sfm.geometry import Pose
 
 
 @dataclass

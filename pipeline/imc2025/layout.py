@@ -13,7 +13,7 @@ import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from pipeline.images import list_images
+from pipeline.io.images import list_images
 from pipeline.layout import LayoutError, Row, SceneInput, image_name, imc2025_split, on_disk, read_csv_rows, sample_submission, spellings
 from pipeline.metrics.imc2025 import SUBMISSION_COLUMNS
 

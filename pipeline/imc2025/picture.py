@@ -16,7 +16,7 @@ import numpy as np
 from pipeline.imc2025.cluster import OUTLIERS
 from pipeline.io.pairs_file import Pair
 from pipeline.io.verified_h5 import read_inlier_counts
-from pipeline.visualize import finish_figure, pyplot
+from pipeline.outputs.visualize import finish_figure, pyplot
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

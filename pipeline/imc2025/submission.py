@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.atomic import write_csv_atomic
-from pipeline.geometry import Pose
 from pipeline.imc2025.layout import IMC2025_COLUMNS, Imc2025Row
+from pipeline.io.atomic import write_csv_atomic
 from pipeline.metrics.imc2025 import NAN_ROTATION, NAN_TRANSLATION, OUTLIERS
-from pipeline.submission import earlier_records, format_array, parse_pose
+from pipeline.outputs.submission import earlier_records, format_array, parse_pose
+from pipeline.sfm.geometry import Pose
 
 Assigned = dict[tuple[str, str], tuple[str, Pose | None]]
 """(dataset, image name) -> (scene label, pose or None)."""

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import h5py
 
-from pipeline.failures import InputError
+from pipeline.infra.failures import InputError
 
 
 class UnreadableFileError(InputError):

@@ -17,10 +17,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from pipeline.atomic import h5_atomic
-from pipeline.failures import InputError
+from pipeline.infra.failures import InputError, shorten
+from pipeline.io.atomic import h5_atomic
 from pipeline.io.h5 import read_h5
-from pipeline.io.limits import shorten
 from pipeline.io.pairs_file import Pair
 
 

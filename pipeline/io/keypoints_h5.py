@@ -1,4 +1,4 @@
-"""``keypoints.h5``: merged keypoints per image and index matches per pair (stage 3's output).
+"""``keypoints.h5``: merged keypoints per image and index matches per pair (the keypoints stage's output).
 
 ``/keypoints/<name>`` float32 (N, 2) and ``/scores/<name>`` float32 (N,) per image;
 ``/matches/<name0>/<name1>`` uint32 (M, 2) keypoint indices and ``/match_scores/<name0>/<name1>``
@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.atomic import h5_atomic
+from pipeline.io.atomic import h5_atomic
 from pipeline.io.h5 import read_h5
 from pipeline.io.pairs_file import Pair
 

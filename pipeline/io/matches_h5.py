@@ -1,4 +1,4 @@
-"""``matches-<matcher>-<hash>.h5``: the raw matches of stage 2, one group per pair.
+"""``matches.h5``: the raw matches of the matches stage, one group per pair.
 
 ``/<name0>/<name1>`` holds ``keypoints0``, ``keypoints1`` (float32 (N, 2), original-image pixels,
 pixel centres at integer coordinates) and ``confidence`` (float32 (N,)). A pair group counts only
@@ -35,6 +35,12 @@ SPACE_MARGIN = 1 << 20  # bytes kept free for HDF5's own metadata
 def signature_text(signature: dict) -> str:
     """The matches file's ``signature`` attribute for a matcher signature (local and Ray runs write the same)."""
     return json.dumps(signature, sort_keys=True, default=str)
+
+def match_identities(identities: dict[str, str], rotations: dict[str, int]) -> dict[str, str]:
+    """Image name -> what its matches depend on: its content identity, and the turn it is matched upright
+    from (``<sha1>@<degrees>``; an image stored upright keeps its identity)."""
+    return {n: f"{i}@{rotations[n]}" if rotations.get(n) else i for n, i in identities.items()}
+
 
 def pair_identity(identities: dict[str, str] | None, a: str, b: str) -> str | None:
     """The identity mark of one pair: its two images' content identities (None: not checked)."""

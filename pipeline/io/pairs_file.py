@@ -12,8 +12,9 @@ import itertools
 from pathlib import Path
 from urllib.parse import quote, unquote
 
-from pipeline.atomic import write_text_atomic
-from pipeline.io.limits import MAX_LIST_BYTES, read_text, shorten
+from pipeline.infra.failures import shorten
+from pipeline.io.atomic import write_text_atomic
+from pipeline.io.limits import MAX_LIST_BYTES, read_text
 
 Pair = tuple[str, str]
 MAX_NAME_CHARS = 4096  # an image name (a path, for hloc's lists) longer than this names no file (PATH_MAX)

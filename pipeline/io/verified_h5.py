@@ -1,4 +1,4 @@
-"""``verified.h5``: the geometrically verified pairs (stage 4's output).
+"""``verified.h5``: the geometrically verified pairs (the verification stage's output).
 
 Per kept pair, ``/<name0>/<name1>/F`` (3x3, original-image pixels, pixel centres at integers) and
 ``inliers`` (uint32 (K, 2) indices into the merged keypoints of ``keypoints.h5``), attribute
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import h5_atomic
+from pipeline.io.atomic import h5_atomic
 from pipeline.io.h5 import read_h5
 from pipeline.io.pairs_file import Pair
 

@@ -25,7 +25,7 @@ class Matcher(Protocol):
     """
 
     name: str
-    rotation_invariant: bool  # False: images turned by 90/180/270 degrees are matched upright (pipeline.orientation)
+    rotation_invariant: bool  # False: images turned by 90/180/270 degrees are matched upright (pipeline.stages.orientation)
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> Matches:
         """Match two images; see the class docstring for the returned arrays."""

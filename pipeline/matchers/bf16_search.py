@@ -3,7 +3,7 @@ largest similarities (or reach a column's threshold), found from one bfloat16 pr
 rows, with a proven bound on its error, so that no pair that matters is missed.
 
 Used by :mod:`pipeline.matchers.nn_matching` where bf16 products are fast (AMX / AVX-512 BF16, as
-:mod:`pipeline.hardware` decides); the matches themselves always come from exact float32 values.
+:mod:`pipeline.infra.hardware` decides); the matches themselves always come from exact float32 values.
 
 bf16 similarities are compared as int16 keys (ordered like the values), and only cheap reductions
 run over a block: a max per chunk of ``CHUNK`` columns, then a look inside the few chunks whose max

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.cache import file_sha1
 from pipeline.config import ConfigError, defaults
+from pipeline.io.digest import file_sha1
 from pipeline.io.hloc_h5 import read_features, read_pair_matches
 
 default_conf: dict[str, Any] = defaults("matcher.hloc")

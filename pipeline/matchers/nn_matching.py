@@ -14,7 +14,7 @@ full matrix is memory-bound. :func:`match_descriptors` can also find the same ma
 2. exact float32 re-scoring of the candidates on the CPU, then the ratio test and the mutual check
    on those exact values (:func:`exact_matches`).
 
-Which search runs is :func:`pipeline.hardware.sift_search`'s decision (``matcher.sift.precision`` and
+Which search runs is :func:`pipeline.infra.hardware.sift_search`'s decision (``matcher.sift.precision`` and
 ``matcher.sift.device``). The exact values come from the same float32 BLAS kernel as one big product
 (:func:`_exact_dots`): with MKL they equal its entries bit for bit in our runs (Intel AMX and AMD
 AVX2 machines), so ties, near-ties and confidences come out as in the plain computation (MKL does

@@ -6,9 +6,9 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from pipeline.cache import stage_key
 from pipeline.config import ConfigError
-from pipeline.failures import InputError
+from pipeline.infra.failures import InputError
+from pipeline.io.digest import stage_key
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import Matcher
 

@@ -8,9 +8,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pipeline import hardware
-from pipeline.config import defaults
-from pipeline.images import to_gray
+from pipeline.config import defaults, validate_section
+from pipeline.infra import hardware
+from pipeline.io.images import to_gray
 
 # Options and their defaults: the ``matcher.sift`` section of configs/default.yaml (documented there).
 default_conf: dict[str, Any] = defaults("matcher.sift")
@@ -49,7 +49,7 @@ class SiftMatcher:
         unknown = set(conf) - set(default_conf)
         if unknown:
             raise ValueError(f"unknown SIFT options {sorted(unknown)}; known: {sorted(default_conf)}")
-        self.conf = {**default_conf, **conf}
+        self.conf = validate_section("matcher.sift", {**default_conf, **conf})  # types, ranges, choices: the schema's
         # Descriptors along each keypoint's own orientation, or (upright) along the image's x axis.
         self.rotation_invariant = not bool(self.conf["upright"])
         self._sift = cv2.SIFT_create(

@@ -9,7 +9,7 @@ multiples of 16).
 
 Precision (``precision``): ``fp32``; ``bf16`` (CPU autocast: convolutions and matrix products in
 bfloat16, normalisations, the residual stream of the transformer and the coarse matching in
-float32); ``fp16`` (the same on CUDA); ``auto``: what :func:`pipeline.hardware.topicfm_precision`
+float32); ``fp16`` (the same on CUDA); ``auto``: what :func:`pipeline.infra.hardware.topicfm_precision`
 finds fast on this hardware (logged once). A precision the hardware cannot run is a ConfigError
 naming the key, raised when the matcher is built. The model is prepared for inference once loaded
 (BatchNorm folded into the convolutions, channels_last backbone; fp32 outputs equal the raw
@@ -25,10 +25,10 @@ import cv2
 import numpy as np
 import torch
 
-from pipeline import hardware
-from pipeline.cache import file_sha1
-from pipeline.config import defaults
-from pipeline.images import to_gray
+from pipeline.config import defaults, validate_section
+from pipeline.infra import hardware
+from pipeline.io.digest import file_sha1
+from pipeline.io.images import to_gray
 from pipeline.topicfm.model import TopicFM
 from pipeline.topicfm.model import default_conf as model_default_conf
 from pipeline.topicfm.topic_transformer import image_topic_distribution
@@ -70,13 +70,13 @@ class TopicFMMatcher:
     """Dense TopicFM matcher; see the module docstring for resizing and coordinates."""
 
     name = "topicfm"
-    rotation_invariant = False  # trained on upright images: turned ones are matched upright (pipeline.orientation)
+    rotation_invariant = False  # trained on upright images: turned ones are matched upright (pipeline.stages.orientation)
 
     def __init__(self, **conf: Any) -> None:
         unknown = set(conf) - set(default_conf)
         if unknown:
             raise ValueError(f"unknown TopicFM options {sorted(unknown)}; known: {sorted(default_conf)}")
-        self.conf = {**default_conf, **conf}
+        self.conf = validate_section("matcher.topicfm", {**default_conf, **conf})  # types, ranges, choices: the schema's
         self.device = torch.device(hardware.resolve_device(str(self.conf["device"]), "matcher.topicfm.device"))
         self.precision, why = hardware.topicfm_precision(str(self.conf["precision"]), self.device.type)
         hardware.log_once("TopicFM", f"{self.precision} on {self.device.type}", why)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pipeline.failures import InputError
+from pipeline.infra.failures import InputError
 from pipeline.io.limits import MAX_TABLE_BYTES, read_bytes
 
 IMAGE_COLUMNS = ("image_path", "image_name", "image")
@@ -98,7 +98,7 @@ def _read_text(path: Path, what: str) -> str:
     return text
 
 
-def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.ndarray]:
+def read_table(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.ndarray]:
     """All cells as strings, the name to use in error messages and each row's 1-based line number.
 
     Blank lines are skipped; a row with more or fewer fields than the header, or a header that
@@ -142,7 +142,7 @@ def _read_csv(source: TableSource, what: str) -> tuple[pd.DataFrame, str, np.nda
     return pd.DataFrame(rows, columns=header, dtype=str), name, np.asarray(lines, dtype=np.int64)
 
 
-def _require(frame: pd.DataFrame, name: str, columns: tuple[str, ...]) -> None:
+def require(frame: pd.DataFrame, name: str, columns: tuple[str, ...]) -> None:
     """Raise ``TableError`` naming the file and every missing column."""
     missing = [c for c in columns if c not in frame.columns]
     if missing:
@@ -165,12 +165,12 @@ def parse_numbers(text: str, count: int | None, name: str, line: int, column: st
 
 def read_poses(source: TableSource, what: str = "submission") -> PoseTable:
     """Read a labels or submission table (any IMC 2023-2025 layout) into a ``PoseTable``."""
-    frame, name, lines = _read_csv(source, what)
+    frame, name, lines = read_table(source, what)
     image_column = next((c for c in IMAGE_COLUMNS if c in frame.columns), None)
     if image_column is None:
         raise TableError(f"{name}: missing an image column (one of {', '.join(map(repr, IMAGE_COLUMNS))}; "
                          f"found: {', '.join(repr(c) for c in frame.columns)})")
-    _require(frame, name, ("dataset", "scene", "rotation_matrix", "translation_vector"))
+    require(frame, name, ("dataset", "scene", "rotation_matrix", "translation_vector"))
     R = np.empty((len(frame), 3, 3))
     t = np.empty((len(frame), 3))
     for row, (rot, trans, line) in enumerate(zip(frame["rotation_matrix"], frame["translation_vector"], lines)):
@@ -182,12 +182,12 @@ def read_poses(source: TableSource, what: str = "submission") -> PoseTable:
 
 def read_thresholds(source: TableSource) -> tuple[dict[tuple[str, str], SceneThresholds], str]:
     """Read per-scene thresholds (IMC2023 rotation/translation lists and/or IMC2024/25 ``thresholds``)."""
-    frame, name, lines = _read_csv(source, "thresholds")
-    _require(frame, name, ("dataset", "scene"))
+    frame, name, lines = read_table(source, "thresholds")
+    require(frame, name, ("dataset", "scene"))
     has_centre = "thresholds" in frame.columns
     has_pair = "rotation_thresholds_deg" in frame.columns or "translation_thresholds_m" in frame.columns
     if has_pair:
-        _require(frame, name, ("rotation_thresholds_deg", "translation_thresholds_m"))
+        require(frame, name, ("rotation_thresholds_deg", "translation_thresholds_m"))
     if not (has_centre or has_pair):
         raise TableError(f"{name}: needs the column 'thresholds' (IMC2024/2025) or 'rotation_thresholds_deg' and "
                          f"'translation_thresholds_m' (IMC2023); found: {', '.join(repr(c) for c in frame.columns)}")
@@ -213,8 +213,8 @@ PAIR_MATRIX_SHAPES: dict[str, tuple[int, ...]] = {
 
 def read_pairs(source: TableSource) -> list[dict[str, object]]:
     """Read a two-view GT table (image0, image1 and any of ``PAIR_MATRIX_SHAPES``) into one dict per pair."""
-    frame, name, lines = _read_csv(source, "pairs")
-    _require(frame, name, ("image0", "image1"))
+    frame, name, lines = read_table(source, "pairs")
+    require(frame, name, ("image0", "image1"))
     pairs = []
     for line, record in zip(lines.tolist(), frame.to_dict("records")):
         pair: dict[str, object] = dict(record)

@@ -43,12 +43,11 @@ several unrelated scenes with single-view distractors (``python -m pipeline synt
 Package layout: :mod:`~pipeline.synth.geometry` (planes, layout, cameras), :mod:`~pipeline.synth.render`
 (textures, rasteriser), :mod:`~pipeline.synth.files` (make_scene, load_scene and the IMC2023 files),
 :mod:`~pipeline.synth.covisibility` (exact depth and covisibility), :mod:`~pipeline.synth.imc2025`
-(the IMC2025 dataset writer), :mod:`~pipeline.synth.cli` (the command line).
+(the IMC2025 dataset writer); its command line is :mod:`pipeline.commands.synth`.
 """
 
 from __future__ import annotations
 
-from pipeline.synth.cli import cli
 from pipeline.synth.covisibility import covisible_pairs, render_depth
 from pipeline.synth.files import (
     CALIBRATION_COLUMNS,
@@ -85,6 +84,6 @@ __all__ = [
     "ARC_STEP_DEG", "CALIBRATION_COLUMNS", "FOCAL_GROUP_MIN", "GROUND_HALF_M", "IMC2025_LABEL_COLUMNS",
     "IMC2025_THRESHOLD_COLUMNS", "LABEL_COLUMNS", "OUTLIERS", "RING_RADIUS_M", "SAMPLE_SUBMISSION_COLUMNS",
     "TEXEL_M", "TEXTURE_STYLES", "THRESHOLD_COLUMNS", "TOWER_HEIGHT_M", "TOWER_RADIUS_M", "WALL_HEIGHT_M",
-    "WALL_RADIUS_M", "WIDE_ARC_STEP_DEG", "Plane", "SynthDataset", "SynthScene", "cli", "covisible_pairs",
+    "WALL_RADIUS_M", "WIDE_ARC_STEP_DEG", "Plane", "SynthDataset", "SynthScene", "covisible_pairs",
     "load_scene", "make_imc2025", "make_scene", "render_depth",
 ]

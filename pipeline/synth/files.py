@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.atomic import atomic_path, write_csv_atomic, write_text_atomic
+from pipeline.io.atomic import atomic_path, write_csv_atomic, write_text_atomic
 from pipeline.synth.geometry import Plane, SynthScene, design_scene
 from pipeline.synth.render import TEXTURE_STYLES, render_views
 from pipeline.synth.turntable import design_turntable

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline import hardware
+from pipeline.infra import hardware
 
 _CONV_GELU = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) if torch.backends.mkldnn.is_available() else None
 
@@ -39,7 +39,7 @@ def conv_gelu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, 
     Follows a CPU autocast the way F.conv2d does (input, weight and bias in the autocast dtype).
     The plain path runs instead where the fused op does not apply: no such op in this build, not
     on CPU, dtypes other than float32 / bfloat16, a dtype oneDNN refuses on this CPU (bf16 without
-    AVX-512 BW/VL/DQ or AVX-NE-CONVERT: :func:`pipeline.hardware.fused_conv_gelu_runs`), or gradients
+    AVX-512 BW/VL/DQ or AVX-NE-CONVERT: :func:`pipeline.infra.hardware.fused_conv_gelu_runs`), or gradients
     needed (the op has no backward).
     """
     dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipeline.images import to_gray
+from pipeline.io.images import to_gray
 
 logger = logging.getLogger(__name__)
 

@@ -1,0 +1,72 @@
+"""``python -m pipeline export hloc``: a scene's keypoints and matches in hloc's files, for other tools.
+
+    python -m pipeline export hloc --work WORK/<dataset>/<scene> --out DIR [--verified]
+
+writes ``DIR/features.h5``, ``DIR/matches.h5`` (:mod:`pipeline.io.hloc_h5`) and ``DIR/pairs.txt`` (one
+``name0 name1`` per line, names as they are: hloc splits lines on whitespace, so a name with a space
+cannot be read there, and the export says so). The keypoints are the scene's merged keypoints
+(``keypoints.h5``), the matches its one-to-one matches before verification, as hloc's own
+``matches.h5`` holds them (``--verified``: only the MAGSAC inliers of ``verified.h5``). The files are
+read back by ``matcher.name: hloc`` (:mod:`pipeline.matchers.hloc`).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from pipeline.infra.failures import InputError, shorten
+from pipeline.infra.paths import check_output
+from pipeline.io.atomic import write_text_atomic
+from pipeline.io.hloc_h5 import write_features, write_matches
+from pipeline.io.keypoints_h5 import read_keypoints, read_merged_matches, read_scores
+from pipeline.io.pairs_file import read_pairs
+from pipeline.io.survey import read_survey
+from pipeline.io.verified_h5 import read_verified
+
+logger = logging.getLogger(__name__)
+
+
+class ExportError(InputError):
+    """A scene work folder that cannot be exported; the message names the missing file."""
+
+
+def export_hloc(scene_work: Path, out: Path, verified: bool = False) -> dict[str, int]:
+    """Write hloc's ``features.h5``, ``matches.h5`` and ``pairs.txt`` for the scene in ``scene_work``; return counts."""
+    scene_work, out = Path(scene_work), Path(out)
+    needed = ["images.json", "pairs.txt", "keypoints.h5"] + (["verified.h5"] if verified else [])
+    missing = [n for n in needed if not (scene_work / n).is_file()]
+    if missing:
+        raise ExportError(f"{scene_work}: no {', '.join(missing)} (run python -m pipeline reconstruct with "
+                          f"--stop-after {'verification' if verified else 'keypoints'} or later first)")
+    check_output(out, "--out", reads=[scene_work], folder=True)
+    infos = read_survey(scene_work / "images.json", strict=True)
+    try:
+        pairs = read_pairs(scene_work / "pairs.txt")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ExportError(f"{scene_work / 'pairs.txt'}: not a readable pairs list: {shorten(exc, 300)}") from None
+    missing = sorted({n for p in pairs for n in p} - set(infos))
+    if missing:
+        raise ExportError(f"{scene_work}: pairs.txt names {len(missing)} image(s) that images.json does not hold "
+                          f"(e.g. {shorten(repr(missing[0]))}); rerun the scene")
+    keypoints = read_keypoints(scene_work / "keypoints.h5")
+    scores = read_scores(scene_work / "keypoints.h5")
+    matches, match_scores = read_merged_matches(scene_work / "keypoints.h5", pairs, with_scores=True)
+    if verified:  # the inliers, each with its match's confidence (one match per image-0 keypoint in a pair)
+        kept = {p: inliers for p, (_, inliers) in read_verified(scene_work / "verified.h5").items()}
+        for p, inliers in kept.items():
+            row = {int(k): n for n, k in enumerate(matches[p][:, 0])}
+            match_scores[p] = match_scores[p][[row[int(k)] for k in inliers[:, 0]]]
+        matches, match_scores = kept, {p: match_scores[p] for p in kept}
+    out.mkdir(parents=True, exist_ok=True)
+    write_features(out / "features.h5", keypoints, scores, {n: (i.width, i.height) for n, i in infos.items() if n in keypoints})
+    write_matches(out / "matches.h5", matches, match_scores, {n: len(k) for n, k in keypoints.items()})
+    spaced = sorted(n for n in keypoints if any(c.isspace() for c in n))
+    if spaced:
+        logger.warning("%d image name(s) hold whitespace (e.g. %r): hloc's pairs.txt reader cannot take them",
+                       len(spaced), spaced[0])
+    write_text_atomic(out / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs if (a, b) in matches))
+    counts = {"images": len(keypoints), "pairs": len(matches), "matches": int(sum(len(m) for m in matches.values()))}
+    logger.info("exported %s to %s: %d images, %d pairs, %d matches%s", scene_work, out, counts["images"],
+                counts["pairs"], counts["matches"], " (verified inliers)" if verified else "")
+    return counts

@@ -1,0 +1,88 @@
+"""The camera check: whether the cameras the database stage shared were right to share, and the scene's
+final models in ``sparse/<k>/``.
+
+When cameras were shared (``cameras.fallback_per_image``), the scene is mapped again with one camera per
+image, and that model is kept when it registers more images, or as many while the grouped model's mean
+reprojection error is above ``cameras.fallback_error_ratio`` times its own (cameras wrongly shared: two
+lenses of one image size without EXIF). Otherwise, and when the mapping ran out of time, or the time
+budget has too little left, or the check fails (a full disk, a COLMAP crash: the grouped model stands,
+named in one line), ``sparse/`` holds the mapping stage's models as they are.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from pathlib import Path
+
+from pipeline.infra.deadline import MIN_MAPPING_S
+from pipeline.infra.failures import fatal_io_error
+from pipeline.infra.paths import remove_tree
+from pipeline.io.models import Models, copy_models, load_models
+from pipeline.io.pairs_file import read_pairs
+from pipeline.io.survey import read_survey
+from pipeline.sfm.cameras import camera_groups, camera_priors
+from pipeline.sfm.colmap_db import build_database
+from pipeline.sfm.mapper import model_score, run_with_info
+from pipeline.stages import StageInputs
+from pipeline.stages.cache import done_info, note
+
+logger = logging.getLogger(__name__)
+
+
+def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
+    """Check the grouping of the scene's cameras and write its final models to ``out``."""
+    mapped, cameras = inputs["mapping"], conf["cameras"]
+    infos = read_survey(inputs["images"])
+    groups, _ = camera_groups(infos, cameras["mode"])
+    deadline = inputs.context.deadline
+    decision = None
+    if (cameras["fallback_per_image"] and len(set(groups.values())) < len(groups)
+            and not done_info(mapped).get("time_limited") and (deadline is None or deadline.left() > MIN_MAPPING_S)):
+        decision = _check(conf, inputs, infos, load_models(mapped), out)
+    if decision is None or decision["kept"] != "per_image":
+        copy_models(mapped, out)
+    models = load_models(out)
+    note(out, models={k: m.num_reg_images() for k, m in models.items()}, **({"fallback": decision} if decision else {}))
+    return out
+
+
+def _check(conf: dict, inputs: StageInputs, infos: dict, grouped: Models, out: Path) -> dict:
+    """Map again with per-image cameras; the decision (and, when per-image wins, its models are in ``out``)."""
+    key = inputs.scene().key
+    work = out.parent
+    alt_db, alt_out = work / "database-per-image.db", work / "sparse-per-image"
+    per_image = camera_groups(infos, "per_image")[0]
+    soft, hard = inputs.context.mapping_limits()
+    try:
+        build_database(conf["cameras"], camera_priors(infos, float(conf["cameras"]["focal_prior"])), per_image,
+                       inputs["keypoints"], inputs["verification"], read_pairs(inputs["pairs"]), alt_db,
+                       inputs.context.colmap_timeout())
+        alt, _ = run_with_info(conf["mapping"], int(conf["run"]["seed"]), alt_db, inputs.scene().image_dir, alt_out, hard,
+                               soft=soft)
+    except (OSError, RuntimeError) as exc:  # a full disk, a COLMAP crash or timeout: the grouped model stands
+        why = fatal_io_error(exc) or f"{type(exc).__name__}: {exc}"
+        logger.warning("%s: the per-image camera check failed (%s); keeping the grouped model", key, why)
+        for leftover in (alt_db, alt_out):
+            with contextlib.suppress(OSError):
+                remove_tree(leftover, work)
+        return {"kept": "grouped", "error": why}
+    finally:
+        with contextlib.suppress(OSError):
+            remove_tree(alt_db, work)
+    min_size = int(conf["mapping"]["min_model_size"])
+    (n_grouped, all_grouped, neg_grouped) = model_score(grouped, min_size)
+    (n_alt, all_alt, neg_alt) = model_score(alt, min_size)
+    ratio = float(conf["cameras"]["fallback_error_ratio"])
+    keep = (n_alt, all_alt) > (n_grouped, all_grouped) or (
+        (n_alt, all_alt) == (n_grouped, all_grouped) and -neg_grouped > ratio * -neg_alt)
+    logger.info("%s: grouped cameras: %d images (%d in all models) at %.3f px; per-image cameras: %d images (%d) "
+                "at %.3f px: kept %s", key, n_grouped, all_grouped, -neg_grouped, n_alt, all_alt, -neg_alt,
+                "per-image" if keep else "grouped")
+    if keep:
+        remove_tree(out, work)
+        alt_out.rename(out)
+    else:
+        remove_tree(alt_out, work)
+    return {"grouped": [n_grouped, all_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, all_alt, round(-neg_alt, 4)],
+            "kept": "per_image" if keep else "grouped"}
