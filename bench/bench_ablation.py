@@ -11,7 +11,9 @@ stages count as ~0 s, so matching time appears only in the first variant).
 Variants (``VARIANTS``): ``base`` (the first defaults: per-image cameras, one mapping attempt, no
 model merging, no relaxed pass, threshold in original pixels, principal points at the centre) and each
 switch on its own (principal-point refinement on top of camera grouping, the only cameras it acts on),
-then ``all`` (every switch).
+then ``all`` (every switch); and the round-4 options that add matches per pair or verify over several
+draws (``MORE_MATCHES``: a second working size, covisible crops, guided matching, COLMAP's SIFT with and
+without affine shapes and domain-size pooling, five MAGSAC draws), best run with ``--base defaults``.
 Leave-one-scene-out: for each real scene, the variant with the best mean over the *other* real scenes
 (IMC2023 + IMC2024 averaged) is chosen and its score on the held-out scene reported.
 
@@ -63,8 +65,19 @@ SWITCHES = {
     "clahe4_robust_mapping": ["matcher.sift.clahe=4.0", "mapping.merge_models=true", "mapping.relaxed_pass=true",
                               "mapping.final_ba=true"],
 }
+# round 4 (wide-baseline objects): more matches per pair and a verification that does not hang on one draw;
+# measured on today's defaults (--base defaults), so not part of "all"
+MORE_MATCHES = {
+    "second_size1280": ["matcher.second_size=1280"],
+    "crops": ["matcher.crops=true"],
+    "guided": ["matcher.sift.guided=true"],
+    "colmap_sift": ["matcher.sift.backend=colmap"],
+    "colmap_sift_affine_dsp": ["matcher.sift.backend=colmap", "matcher.sift.affine_shape=true",
+                               "matcher.sift.domain_size_pooling=true"],
+    "draws5": ["verification.draws=5"],
+}
 VARIANTS = {"base": [], **SWITCHES, "all": sorted({o for v in SWITCHES.values() if "matcher.sift.clahe=2.0" not in v
-                                                   for o in v})}
+                                                   for o in v}), **MORE_MATCHES}
 # Synthetic scenes: (scene name, make_scene keyword arguments).
 SYNTHETIC = {
     "low-texture": {"n_images": 12, "texture": "low"},
@@ -78,10 +91,15 @@ SYNTHETIC = {
     # a plaster object on a dark background, the lamp turning with the camera (pipeline.synth.turntable)
     "turntable48": {"n_images": 48, "layout": "turntable"},
     "turntable16": {"n_images": 16, "layout": "turntable"},
+    # the same rings rendered as real plaster captures look (pipeline.synth.render HARD_*): they fail as the real
+    # sparse ring does (few keypoints on the object, shading that changes with the view, cast shadows, JPEG)
+    "hard-ring16": {"n_images": 16, "layout": "turntable", "look": "hard"},
+    "hard-ring24": {"n_images": 24, "layout": "turntable", "look": "hard"},
 }
 
 
-def make_root(train: Path | None, synthetic: bool, where: Path) -> tuple[Path, dict[str, Path]]:
+def make_root(train: Path | None, synthetic: bool, where: Path, only: list[str] | None = None
+              ) -> tuple[Path, dict[str, Path]]:
     """An IMC2023-layout root holding the real scenes (symlinked) and the synthetic ones; label files per dataset."""
     root = where / "data"
     (root / "train").mkdir(parents=True)
@@ -93,6 +111,8 @@ def make_root(train: Path | None, synthetic: bool, where: Path) -> tuple[Path, d
     if synthetic:
         synth_root = where / "synthetic"
         for k, (name, kwargs) in enumerate(SYNTHETIC.items()):
+            if only is not None and name not in only:
+                continue  # the seed stays k: a scene renders the same with or without the others
             make_scene(synth_root, seed=k, dataset="synthetic", scene=name, **kwargs)
         (root / "train" / "synthetic").symlink_to(synth_root / "train" / "synthetic")
         labels["synthetic"] = synth_root / "train"
@@ -133,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", type=Path, default=DEFAULT_TRAIN, help="IMC2023-layout train folder with labels")
     p.add_argument("--no-real", action="store_true", help="skip the real scenes")
     p.add_argument("--no-synthetic", action="store_true", help="skip the synthetic scenes")
+    p.add_argument("--synthetic-scenes", nargs="+", choices=list(SYNTHETIC), default=None, metavar="NAME",
+                   help="only these synthetic scenes (default: all of SYNTHETIC)")
     p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="extra override for every variant (e.g. matcher.name=sift, the default here)")
@@ -143,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_ablation_"))
-    root, labels = make_root(None if args.no_real else args.data.resolve(), not args.no_synthetic, work)
+    root, labels = make_root(None if args.no_real else args.data.resolve(), not args.no_synthetic, work,
+                             args.synthetic_scenes)
     table: dict[str, dict[str, dict]] = {}
     for variant in args.variants:
         base = BASE if args.base == "first" else []

@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--turntables", action="store_true",
                    help="also mix in two rendered turntable scenes (pipeline.synth.turntable): a 48-view ring and a "
                         "sparse 16-view ring of a low-texture object on a dark background")
+    p.add_argument("--hard-ring", action="store_true",
+                   help="also mix in a sparse 16-view ring rendered with the hard look (pipeline.synth.render: darker, "
+                        "a sheen on every face, cast shadows, JPEG), as real plaster objects look")
     p.add_argument("--work", type=Path, default=None, help="work folder (default: a temporary one, removed)")
     p.add_argument("--config", default="configs/fast_cpu.yaml", help="config (default: SIFT at 1024 px, 4000 keypoints)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -149,6 +152,10 @@ def main(argv: list[str] | None = None) -> int:
             make_scene(work / "turntables", n_images=n, seed=k, dataset="turntable", scene=f"turntable{n}",
                        layout="turntable")
         trains.append(work / "turntables" / "train")
+    if args.hard_ring:
+        make_scene(work / "hard", n_images=16, seed=2, dataset="hard", scene="hard-ring16", layout="turntable",
+                   look="hard")
+        trains.append(work / "hard" / "train")
     labels_csv, thresholds_csv, scene_of = build_dataset(trains, args.pairs, work / "data")
     config = load_config(args.config, ["matcher.name=sift", *args.overrides, "imc2025.split_components=false"])
     split_config = load_config(args.config, ["matcher.name=sift", *args.overrides, "imc2025.split_components=true"])

@@ -42,6 +42,10 @@ matcher:
   # topicfm (needs weights) or sift. When topicfm's weights are missing the run falls back to
   # SIFT with one loud warning, recorded in the run summary.
   name: topicfm  # [one of topicfm | sift | hloc]
+  # More matches per pair from the same matcher (pipeline/matchers/refine.py; not for hloc), united before verification:
+  second_size: null  # [int? 32..side] also match every pair with its images at this longest side (up or down)
+  crops: false       # [bool] also match each pair's covisible region (the box of its first verified matches), cut from
+                     # both images and enlarged to the working size (at most 2x)
   topicfm:
     weights: weights/topicfm_fast.ckpt   # [text?] released checkpoint (topicfm_fast.ckpt / topicfm_plus.ckpt)
     variant: fast                        # [one of fast | plus] must agree with the checkpoint
@@ -82,6 +86,14 @@ matcher:
     contrast_threshold: 0.0025  # [number 0..] OpenCV's (divided by 3 octave layers inside). The strongest max_keypoints are kept,
                                 # so where an image has that many above 0.02 (COLMAP's default peak threshold)
                                 # nothing changes; low-texture images get weaker ones instead of none
+    backend: opencv         # [one of opencv | colmap] whose SIFT detects and describes: OpenCV's, or COLMAP's (pycolmap,
+                            # peak threshold contrast_threshold / 3), which alone has the two options below
+    affine_shape: false     # [bool] colmap backend: affine-covariant keypoint shapes (COLMAP's estimate_affine_shape)
+    domain_size_pooling: false  # [bool] colmap backend: descriptors pooled over several patch sizes (COLMAP's DSP-SIFT)
+    guided: false           # [bool] guided matching (COLMAP's guided_matching): after a MAGSAC fundamental matrix on the
+                            # ratio-test matches (at least 8 inliers), each keypoint's match is searched again among the
+                            # keypoints within guided_px of its epipolar line only, with the same ratio and mutual tests
+    guided_px: 2.0          # [number 1e-06..] epipolar distance, in pixels of the working size (max_size)
 
 orientation:
   # Images stored turned by 90/180/270 degrees (a camera held sideways, EXIF ignored) are found from SIFT matches
@@ -101,6 +113,22 @@ keypoints:
   # are shared across pairs already and are not snapped (the matches file says which).
   cell_px: 1.0  # [number 1e-06..]
 
+gps:
+  # --model-out: where at least min_share of a model's registered images have EXIF GPS, the model is written in
+  # metres, east-north-up around the first such image (a similarity from the camera centres to the GPS positions,
+  # RANSAC over triples, then least squares on the images within max_error_m); where the positions do not agree
+  # with the model it is written as it was. MODEL/gps.json says which, and each image's residual.
+  align: true        # [bool]
+  max_error_m: 10.0  # [number 0.001..] consumer GPS is good to a few metres
+  min_share: 0.5     # [number 0..1]
+
+masks:
+  # COLMAP's masks: FOLDER/<image name>.png, black (0) where nothing may be detected or matched (a turntable, the
+  # sky, a moving person), of the image's size; {dataset} and {scene} in the folder are the scene's. Matches with
+  # an end on a masked pixel are dropped before the keypoints are merged, whatever the matcher, so no keypoint
+  # or match of the database lies there. An image without a mask file is used whole.
+  folder: null  # [text?]
+
 verification:
   # Fundamental matrix per pair with OpenCV USAC_MAGSAC on the merged keypoints.
   threshold_px: 1.0       # [number 1e-06..] MAGSAC threshold in pixels of the original image (or see scale_threshold)
@@ -108,6 +136,8 @@ verification:
   confidence: 0.9999  # [number 0..1]
   max_iters: 10000  # [int 1..iters]
   min_inliers: 15         # [int 8..count] pairs with fewer inliers are dropped
+  draws: 1                # [int 1..20] MAGSAC runs per pair, the matches shuffled by seeds run.seed, run.seed+1, ...
+                          # (seed 0: the stored order): the one with the most inliers is kept (the first on ties)
 
 cameras:
   model: SIMPLE_RADIAL  # [one of SIMPLE_PINHOLE | PINHOLE | SIMPLE_RADIAL | RADIAL | OPENCV]
@@ -115,15 +145,29 @@ cameras:
   # auto: images with the same EXIF make/model/focal and size share one; images without EXIF share by
   # size when they come in at most 2 sizes (one capture), else every image has its own (a mixed folder).
   mode: auto  # [one of auto | per_size | per_image]
-  # When cameras are shared, also map with per-image cameras and keep that model when it registers more
-  # images, or as many while the grouped mean reprojection error is above fallback_error_ratio x its own
-  # (cameras wrongly shared, e.g. two lenses of one image size without EXIF). Costs one more mapping.
+  # When cameras are shared, also map with per-image cameras (costs one more mapping). Where the per-image
+  # focal lengths of a shared camera's images disagree (90th / 10th percentile above fallback_focal_spread:
+  # cameras wrongly shared, e.g. two lenses of one image size without EXIF), keep that model when it
+  # registers more images, or as many while the grouped mean reprojection error is above fallback_error_ratio
+  # x its own. Where they agree (one camera, as grouped), keep it only when it registers fallback_min_gain
+  # x the grouped count more images, and at least 2 more: one shared camera constrains the intrinsics better.
   fallback_per_image: true  # [bool]
   fallback_error_ratio: 1.5  # [number 1..]
+  fallback_focal_spread: 1.15  # [number 1..]
+  fallback_min_gain: 0.25   # [number 0..]
   focal_prior: 1.2          # [number 0.001..] without EXIF: focal = focal_prior * max(width, height) (COLMAP's default)
+  file: null                # [text?] known intrinsics: COLMAP's cameras.txt (one camera per image size) or a per-image CSV
+                            # as IMC's calibration.csv (image or image_path, calibration_matrix); images of one known
+                            # camera share it, and no per-image fallback is tried
+  known: init               # [one of init | fixed] init: the known intrinsics are the start, refined; fixed: no bundle
+                            # adjustment changes any camera's intrinsics (give every image's camera)
 
 mapping:
   method: incremental       # [one of incremental | global] incremental (pycolmap.incremental_mapping) | global (pycolmap.global_mapping)
+  grow_from: null           # [text?] a model (a sparse folder) made before from some of this scene's images: they keep its
+                            # poses and intrinsics as the start, the others are registered into it, then one bundle
+                            # adjustment (reconstruct --model-out MODEL sets it when MODEL holds the model of the same
+                            # photo folder: photos added to the folder are added to the model)
   min_model_size: 3  # [int 2..count]
   multiple_models: true  # [bool]
   num_threads: 1            # [int -1..threads] 1: byte-identical reruns (COLMAP's multi-threaded bundle adjustment differs by ~1e-15)
@@ -139,7 +183,8 @@ mapping:
                             # the rendered 16-view turntable rings, which the mapper leaves in pieces, in one model
                             # (bench/README.md, bench_fragments.py). It also registers images through links the merge
                             # rejects (tests/test_mapping_robust.py), so the IMC2025 profile turns it off
-  relaxed:                  # (this also merges models that connect to the best one; every verified pair is used)
+  relaxed:                  # (this also merges models that connect to the best one)
+    min_num_matches: 1      # [int 1..count] verified pairs with fewer inliers are not used (1: every verified pair)
     abs_pose_min_num_inliers: 10  # [int 3..count]
     abs_pose_min_inlier_ratio: 0.1  # [number 0..1]
     abs_pose_max_error: 16.0  # [number 0.1..]

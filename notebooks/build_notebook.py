@@ -105,7 +105,7 @@ import pycolmap
 from IPython.display import Image, Markdown, display
 
 from pipeline.cli import setup_logging
-from pipeline.config import load_config
+from pipeline.config import load_config, with_values
 from pipeline.imc2025.picture import draw_dataset_graph
 from pipeline.io.models import load_models
 from pipeline.matchers.provider import MatcherProvider
@@ -117,7 +117,7 @@ setup_logging()
 BUDGET_SECONDS = budget_seconds(BUDGET_HOURS, "PIPELINE_BUDGET_HOURS")  # nan, inf, 0 or text: one clear error here
 if not DATA:
     raise FileNotFoundError(f"no image-matching-challenge-* folder with a sample_submission.csv under {KAGGLE_INPUT}; set PIPELINE_DATA")
-overrides = ([f"matcher.name={MATCHER}"] if MATCHER else []) + ([f"matcher.topicfm.weights={weights}"] if weights else [])
+overrides = [f"matcher.topicfm.weights={weights}"] if weights else []
 if weights and not WEIGHTS and found.variant:
     overrides.append(f"matcher.topicfm.variant={found.variant}")
 gpus = hardware.cuda_count()
@@ -129,11 +129,14 @@ elif gpus >= 2:
 else:
     print("matching on", "the GPU" if gpus else "the CPU")
 config = load_config(CONFIG, overrides + OVERRIDES)
+if MATCHER:  # a notebook parameter, set as a config file would set it: TopicFM without weights falls back to SIFT
+    config = with_values(config, {"matcher.name": MATCHER}, given=True)
 plan = plan_run(DATA, WORK)
 IMC2025 = plan.kind == "imc2025"  # flat mixed folders: scenes are found by clustering
 PICTURES.mkdir(parents=True, exist_ok=True)
 print(plan.describe)
-print("matcher:", config["matcher"]["name"], "| overrides:", overrides + OVERRIDES)
+print("matcher:", config["matcher"]["name"], f"(PIPELINE_MATCHER={MATCHER})" if MATCHER else "", "| overrides:",
+      overrides + OVERRIDES)
 '''
 
 PAIRS_MD = """\

@@ -4,10 +4,8 @@ Data flow (one function per arrow, each stage cached on disk):
 images -> pairs.txt -> matches.h5 -> keypoints.h5 -> verified.h5 -> database.db -> sparse/<k>/ -> submission.csv
 """
 
-import importlib.util as _util
-
 __version__ = "0.1.0"
 
-if _util.find_spec("cv2") is None:  # the package does not depend on one OpenCV distribution (see pyproject.toml)
-    raise ImportError("pipeline needs OpenCV (any of opencv-python, opencv-python-headless, opencv-contrib-python "
-                      ">= 4.10): pip install 'topicfm-sfm-pipeline[opencv]'")
+# The package does not depend on one OpenCV distribution (see pyproject.toml): where none is installed, the
+# command line says so in one line (pipeline.infra.invocation.OPENCV_HINT), and a module that needs it fails
+# on ``import cv2``.

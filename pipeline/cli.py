@@ -7,10 +7,13 @@ argparse parser, so ``python -m pipeline <command> --help`` documents it.
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import logging
 import os
 import sys
 from collections.abc import Callable
+
+from pipeline.infra.invocation import OPENCV_HINT, program
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "reconstruct": ("pipeline.commands.reconstruct", "IMC data or a folder of images -> COLMAP models and an IMC submission"),
@@ -19,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("pipeline.commands.synth", "render a synthetic scene with exact ground truth in IMC2023 layout"),
     "evaluate": ("pipeline.commands.evaluate", "score a submission with the IMC2023 / IMC2024 / IMC2025 metrics"),
     "pairs": ("pipeline.commands.pairs", "select image pairs for one folder of images (exhaustive / retrieval / ...)"),
+    "localize": ("pipeline.commands.localize", "poses of new images in a model written by reconstruct --model-out"),
+    "triangulate": ("pipeline.commands.triangulate", "a model from known poses: points triangulated, the poses kept"),
     "export": ("pipeline.commands.export", "a scene's keypoints and matches as hloc's features.h5 / matches.h5 / pairs.txt"),
 }
 
@@ -34,9 +39,10 @@ def setup_logging(level: int = logging.INFO) -> None:
 def usage() -> str:
     """Return the top-level help text listing every command."""
     width = max(len(c) for c in COMMANDS)
-    lines = ["usage: python -m pipeline <command> [options]", "", "commands:"]
+    prog = program()
+    lines = [f"usage: {prog} <command> [options]", "", "commands:"]
     lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
-    lines += ["", "Run 'python -m pipeline <command> --help' for a command's options."]
+    lines += ["", f"Run '{prog} <command> --help' for a command's options."]
     return "\n".join(lines)
 
 
@@ -99,5 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     setup_logging()
+    if importlib.util.find_spec("cv2") is None:  # every command reads images or geometry with OpenCV
+        logging.getLogger("pipeline").error("%s %s: %s", program(), name, OPENCV_HINT)
+        return 2
     module = importlib.import_module(COMMANDS[name][0])
     return run_command(module.cli, rest)

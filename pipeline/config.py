@@ -142,12 +142,15 @@ def profile(name: str) -> dict:
 
 
 class Config(dict):
-    """A loaded config: its sections, and the dotted keys its user gave (in config files other than the default,
-    or as ``--set``): :attr:`given`. Copies and pickles keep both."""
+    """A loaded config: its sections, the dotted keys its user gave (in config files other than the default,
+    or as ``--set``): :attr:`given`, and of those the ones given on the command line (``--set``, or an
+    option such as ``--matcher``): :attr:`asked`. Copies and pickles keep all three."""
 
-    def __init__(self, data: Any = (), given: frozenset[str] | set[str] = frozenset()) -> None:
+    def __init__(self, data: Any = (), given: frozenset[str] | set[str] = frozenset(),
+                 asked: frozenset[str] | set[str] = frozenset()) -> None:
         super().__init__(data)
         self.given = frozenset(given)
+        self.asked = frozenset(asked)
 
 
 def given_keys(config: dict) -> frozenset[str]:
@@ -155,10 +158,15 @@ def given_keys(config: dict) -> frozenset[str]:
     return getattr(config, "given", frozenset())
 
 
+def asked_keys(config: dict) -> frozenset[str]:
+    """The keys the user of ``config`` set on the command line (none for a plain dict)."""
+    return getattr(config, "asked", frozenset())
+
+
 def with_values(config: dict, values: dict[str, Any], given: bool = False) -> Config:
     """``config`` with the dotted keys of ``values`` set (each must exist, with a value the schema allows); the
     one way a config is changed: overrides (``given``: they count as the user's), profiles, the time budget."""
-    out = Config(copy.deepcopy(dict(config)), given_keys(config) | (set(values) if given else set()))
+    out = Config(copy.deepcopy(dict(config)), given_keys(config) | (set(values) if given else set()), asked_keys(config))
     for key, value in values.items():
         node = out
         *parents, last = key.split(".")
@@ -286,8 +294,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
 def apply_overrides(config: dict, overrides: list[str]) -> Config:
     """Apply dotted overrides (``section.key=value``, the value read as YAML; the keys count as given); an
     unknown key is an error listing the keys that do exist there."""
-    config = Config(copy.deepcopy(dict(config)), given_keys(config))
-    given = set(config.given)
+    config = Config(copy.deepcopy(dict(config)), given_keys(config), asked_keys(config))
+    given, asked = set(config.given), set(config.asked)
     for text in overrides:
         parts, value = parse_override(text)
         node = config
@@ -303,10 +311,13 @@ def apply_overrides(config: dict, overrides: list[str]) -> Config:
                     raise ConfigError(f"override {shorten(repr(text))}: {'.'.join(parts)} is a section of keys "
                                       f"({', '.join(sorted(node[part]))}), not a value")
                 node[part] = value
-                given |= set(leaf_keys(value, tuple(parts))) if isinstance(value, dict) else {".".join(parts)}
+                keys = set(leaf_keys(value, tuple(parts))) if isinstance(value, dict) else {".".join(parts)}
+                given |= keys
+                asked |= keys
             else:
                 node = node[part]
     config.given = frozenset(given)
+    config.asked = frozenset(asked)
     return config
 
 

@@ -238,7 +238,12 @@ def detect_layout(root: str | Path, split: str | None = None, scenes: list[str] 
     """
     root = Path(root)
     if not root.is_dir():
+        if root.exists() or root.is_symlink():
+            what = "a file" if root.is_file() else "not a folder"
+            raise LayoutError(f"{root}: is {what}; give the folder that holds the images (or a competition root)")
         raise LayoutError(f"{root}: input folder does not exist")
+    if not any(root.iterdir()):
+        raise LayoutError(f"{root}: the folder is empty: put the images there (or train/, test/ of a competition)")
     sample = sample_submission(root)
 
     if (root / "train").is_dir() or (root / "test").is_dir():

@@ -155,3 +155,22 @@ def test_unknown_config_key_is_a_clear_error(tmp_path: Path, caplog) -> None:
         code = main(["reconstruct", "--data", str(tmp_path), "--out", str(tmp_path / "o.csv"), "--set", "matcher.sift.max_sise=3"])
     assert code == 2
     assert "no key 'max_sise' in matcher.sift" in caplog.text and "max_size" in caplog.text
+
+
+def test_the_help_names_the_console_script_and_a_missing_opencv_is_one_line(monkeypatch, capsys, caplog) -> None:
+    import importlib.util
+    import subprocess
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["/usr/local/bin/topicfm-sfm", "--help"])
+    assert main(["--help"]) == 0
+    assert capsys.readouterr().out.startswith("usage: topicfm-sfm <command>")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "cv2" else real(name, *a))
+    with caplog.at_level(logging.ERROR):
+        assert main(["reconstruct", "--help"]) == 2
+    assert "topicfm-sfm reconstruct: OpenCV is not installed" in caplog.text and "pip install" in caplog.text
+    # the package itself imports without OpenCV (only the modules that use it need it)
+    code = "import sys; sys.modules['cv2'] = None; import pipeline, pipeline.cli, pipeline.config; print('ok')"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert done.stdout.strip() == "ok", done.stderr

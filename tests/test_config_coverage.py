@@ -30,6 +30,7 @@ STAGE_SECTIONS = {
     "verification": "verified.h5",
     "cameras": "database.db",
     "mapping": "sparse/",
+    "masks": "keypoints.h5 (the masks' content: pipeline.stages.keypoints.key_parts)",
 }
 # Keys that are not in any cache key, and why that is right.
 NOT_CACHED = {
@@ -40,6 +41,9 @@ NOT_CACHED = {
     "run.ray.": "operational: where and how many Ray workers run; the same matches (tests/test_ray.py)",
     "imc2025.": "read fresh: the clustering of an IMC2025 dataset is computed on every run from its models",
     "fmatrix.": "read fresh: the IMC2022 fmatrix command caches nothing",
+    "gps.": "read fresh: --model-out aligns the models it writes; the work folder's models stay as mapped",
+    "matcher.second_size": "keyed: the refined matcher's signature holds it (checked below)",
+    "matcher.crops": "keyed: the refined matcher's signature holds it (checked below)",
     "matcher.name": "keyed: the matcher's signature holds its name, and the matches file is named after it",
     "matcher.topicfm.": "keyed by TopicFM's signature (checked below)",
     "matcher.sift.": "keyed by SIFT's signature (checked below)",
@@ -59,7 +63,8 @@ SAME_MATCHES = {
 # Another valid value for each matcher key whose change must change the signature.
 CHANGED = {
     "sift": {"max_size": 800, "max_keypoints": 1000, "root_sift": False, "upright": True, "ratio": 0.9,
-             "mutual": False, "clahe": 2.0, "contrast_threshold": 0.01},
+             "mutual": False, "clahe": 2.0, "contrast_threshold": 0.01, "backend": "colmap", "affine_shape": True,
+             "domain_size_pooling": True, "guided": True, "guided_px": 3.0},
     "topicfm": {"variant": "plus", "max_size": 640, "match_threshold": 0.3},
 }
 
@@ -133,4 +138,18 @@ def test_every_matcher_key_that_changes_matches_changes_the_signature(name: str)
     signature = load_matcher(name, **base).signature()
     for key, value in CHANGED[name].items():
         assert value != base[key], key
-        assert load_matcher(name, **{**base, key: value}).signature() != signature, key
+        changed = {**base, key: value}
+        if key in ("affine_shape", "domain_size_pooling"):
+            changed["backend"] = "colmap"  # COLMAP's SIFT alone has them
+            signature = load_matcher(name, **{**base, "backend": "colmap"}).signature()
+        assert load_matcher(name, **changed).signature() != signature, key
+        signature = load_matcher(name, **base).signature()
+
+
+@pytest.mark.parametrize("override", ["matcher.second_size=2400", "matcher.crops=true"])
+def test_the_refining_keys_change_the_matchers_signature(override: str) -> None:
+    from pipeline.matchers.provider import MatcherProvider
+
+    plain = load_config(None, ["matcher.name=sift", "matcher.sift.device=cpu"])
+    changed = load_config(None, ["matcher.name=sift", "matcher.sift.device=cpu", override])
+    assert MatcherProvider(plain).get().signature() != MatcherProvider(changed).get().signature()

@@ -111,6 +111,12 @@ def test_export_then_import_gives_the_same_submission(tmp_path: Path) -> None:
         valid = m0 >= 0
         assert valid.sum() > 50 and m0[valid].max() < len(kp1)
         assert len(np.unique(m0[valid])) == valid.sum()  # one-to-one
+        # SIFT's descriptors, (128, N) as hloc stores them: matching them again finds the exported matches
+        d0, d1 = fh[a]["descriptors"][()], fh[b]["descriptors"][()]
+        assert d0.shape == (128, len(kp0)) and d1.shape == (128, len(kp1)) and d0.dtype == np.float32
+        np.testing.assert_allclose(np.linalg.norm(d0, axis=0), 1.0, atol=1e-4)
+        nearest = np.argmax(d0.T @ d1, axis=1)
+        assert (nearest[valid] == m0[valid]).mean() > 0.99
 
     imported = load_config(None, ["matcher.name=hloc", f"matcher.hloc.features={exported / 'features.h5'}",
                                   f"matcher.hloc.matches={exported / 'matches.h5'}", "pairs.strategies=[file]",

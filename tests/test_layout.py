@@ -74,3 +74,18 @@ def test_scene_filter(tmp_path: Path) -> None:
     assert [s.key for s in layout.scenes] == ["ds/b"] and len(layout.rows) == 1
     with pytest.raises(LayoutError, match="unknown scene"):
         detect_layout(tmp_path, scenes=["ds/zzz"])
+
+
+def test_a_file_an_empty_folder_and_a_missing_one_are_each_named(tmp_path: Path) -> None:
+    photo = tmp_path / "photo.jpg"
+    photo.write_bytes(b"not a folder")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(LayoutError, match="photo.jpg: is a file; give the folder"):
+        detect_layout(photo)
+    with pytest.raises(LayoutError, match="empty: the folder is empty"):
+        detect_layout(tmp_path / "empty")
+    with pytest.raises(LayoutError, match="nowhere: input folder does not exist"):
+        detect_layout(tmp_path / "nowhere")
+    from pipeline.cli import main
+
+    assert main(["reconstruct", str(photo), "--work", str(tmp_path / "w")]) == 2

@@ -184,6 +184,12 @@ def test_the_relaxed_pass_registers_through_wrong_links(verified_scene: Path, tm
     assert sorted(m.num_reg_images() for m in apart.values()) == [5, 5]
     assert all(_max_relative_rotation_error(m, labels) < 1.0 for m in apart.values())
     assert joined[0].num_reg_images() == 10 and _max_relative_rotation_error(joined[0], labels) > 30.0
+    # Used only through pairs the mapper itself trusts (mapping.relaxed.min_num_matches 15, as the IMC2025
+    # profile sets it), the relaxed pass leaves the weak wrong links alone.
+    trusted = mapping.run({**conf, "relaxed_pass": True, "relaxed": {**conf["relaxed"], "min_num_matches": 15}}, 0, db,
+                          images, tmp_path / "trusted")
+    assert sorted(m.num_reg_images() for m in trusted.values()) == [5, 5]
+    assert all(_max_relative_rotation_error(m, labels) < 1.0 for m in trusted.values())
 
 
 @pytest.mark.slow
@@ -205,3 +211,43 @@ def test_a_failed_merge_keeps_the_models(verified_scene: Path, tmp_path: Path, m
     models = mapping.run(conf, 0, db, images, tmp_path / "m", isolated=False)
     assert sorted(m.num_reg_images() for m in models.values()) == [5, 5]
     assert all(isinstance(m, pycolmap.Reconstruction) for m in models.values())
+
+
+def test_per_image_cameras_must_register_clearly_more_where_their_focals_agree() -> None:
+    """The camera check's judgement: agreeing per-image focal lengths say the capture is the one camera the
+    grouping shared, so one more image is not worth a camera per image; disagreeing ones (two lenses) keep
+    the old rule (more images, or as many at a clearly lower reprojection error)."""
+    from pipeline.stages.camera_check import keep_per_image
+
+    cameras = load_config(None, [])["cameras"]
+    agree, disagree = 1.05, 1.4
+    assert not keep_per_image((7, 7, -0.5), (8, 8, -0.5), agree, cameras)  # the hidden ring: 7 grouped, 8 per image
+    assert keep_per_image((7, 7, -0.5), (8, 8, -0.5), disagree, cameras)
+    assert keep_per_image((8, 8, -0.5), (10, 10, -0.5), agree, cameras)  # 25% of 8 = 2 more: clearly more
+    assert not keep_per_image((12, 12, -0.5), (14, 14, -0.5), agree, cameras)  # 2 < 25% of 12
+    assert keep_per_image((12, 12, -1.2), (12, 12, -0.5), disagree, cameras)  # wrongly shared: error 2.4x
+    assert not keep_per_image((12, 12, -1.2), (12, 12, -0.5), agree, cameras)
+    assert not keep_per_image((12, 12, -0.5), (11, 12, -0.3), disagree, cameras)
+
+
+@pytest.mark.slow
+def test_known_cameras_are_used_and_held_fixed(tmp_path: Path) -> None:
+    """cameras.file: IMC's calibration.csv layout gives each image its camera (PINHOLE, COLMAP's corner origin);
+    cameras.known fixed keeps it through every adjustment, init refines it from there."""
+    import pycolmap
+
+    make_scene(tmp_path / "data", n_images=8, seed=6, size=(480, 360))
+    calib = tmp_path / "data" / "train" / "calibration.csv"
+    k = [float(v) for v in pd.read_csv(calib)["calibration_matrix"][0].split(";")]
+    wanted = [k[0], k[4], k[2] + 0.5, k[5] + 0.5]
+    sparse = {}
+    for mode in ("fixed", "init"):
+        config = load_config(None, [*FAST, f"cameras.file={calib}", f"cameras.known={mode}"])
+        run(tmp_path / "data", tmp_path / f"{mode}.csv", config, tmp_path / "work")
+        sparse[mode] = pycolmap.Reconstruction(str(tmp_path / "work" / "synthetic" / "box-scene" / "sparse" / "0"))
+        assert sparse[mode].num_reg_images() == 8
+        assert {c.model for c in sparse[mode].cameras.values()} == {pycolmap.CameraModelId.PINHOLE}
+    (fixed,) = sparse["fixed"].cameras.values()
+    np.testing.assert_array_equal(fixed.params, wanted)
+    (refined,) = sparse["init"].cameras.values()
+    assert not np.array_equal(refined.params, wanted) and np.allclose(refined.params, wanted, rtol=0.01)

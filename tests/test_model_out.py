@@ -65,6 +65,9 @@ def test_the_page_embeds_every_camera_and_is_drawn_by_its_script(model_run, tmp_
     data = json.loads(page[start:page.index("</script>", start)])
     assert len(data["centres"]) == len(data["corners"]) == N_IMAGES and len(data["points"]) == len(data["colors"]) > 100
     assert "http" not in page.replace("http-equiv", "")  # nothing fetched: the page works offline
+    total = pycolmap.Reconstruction(str(base / "model" / "sparse" / "0")).num_points3D()
+    assert f"{N_IMAGES} cameras, {total:,} points" in page  # the model's count, not the drawn sample's
+    assert total == len(data["points"]) or f"({len(data['points']):,} drawn" in page
     node = shutil.which("node")
     if node is None:
         pytest.skip("node is not installed: the page's script was not executed (its data was checked above)")
@@ -90,6 +93,34 @@ console.log(JSON.stringify({squares, strokes, listeners}));
     assert out.returncode == 0, out.stderr
     drawn = json.loads(out.stdout)
     assert drawn == {"squares": 1 + len(data["points"]), "strokes": N_IMAGES, "listeners": 4}  # 1: the background
+
+
+def test_the_page_draws_the_points_and_cameras_in_a_real_browser(model_run, tmp_path: Path) -> None:
+    """view.html opened in headless Chromium (Debian's package; .ci/run installs it): the screenshot holds the
+    red camera frusta and the coloured points on the dark background, and the title gives the model's counts."""
+    import os
+
+    import cv2
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed: .ci/run installs it (apt-get install chromium)")
+        pytest.skip("chromium is not installed: the page was not opened in a browser (apt-get install chromium)")
+    _, base = model_run
+    shot = tmp_path / "shot.png"
+    subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
+                    f"--screenshot={shot}", "--window-size=800,600", (base / "model" / "view.html").as_uri()],
+                   capture_output=True, timeout=120, check=True)
+    image = cv2.imread(str(shot))
+    assert image is not None and image.shape[:2] == (600, 800)
+    b, g, r = (image[60:, :, k].astype(int) for k in range(3))  # below the title line
+    frusta = (r > 150) & (g < 110) & (b < 110)
+    background = (abs(r - 17) < 6) & (abs(g - 17) < 6) & (abs(b - 17) < 6)
+    points = ~background & ~frusta
+    assert frusta.sum() > 200, frusta.sum()  # N_IMAGES red frusta, a few hundred pixels of lines
+    assert points.sum() > 500, points.sum()  # the coloured points
+    assert background.mean() > 0.5  # on the dark page
 
 
 def test_viewer_geometry_is_up_aligned_and_near_the_cameras(model_run) -> None:
@@ -125,3 +156,98 @@ def test_model_out_inside_the_photos_is_refused(photos: Path, tmp_path: Path, ca
     code = main(["reconstruct", str(photos), "--work", str(tmp_path / "work"), "--model-out", str(photos / "model"), *FAST])
     assert code == 2
     assert not (photos / "model").exists() and not (tmp_path / "work" / "submission.csv").exists()
+
+
+def test_dense_out_is_a_workspace_pycolmap_reads_with_the_models_poses(photos: Path, model_run, tmp_path: Path) -> None:
+    """--dense-out: COLMAP's undistorted workspace of the largest model (images/, sparse/ with pinhole cameras,
+    stereo/), the poses those of the model; refused inside the input and over --model-out."""
+    _, base = model_run
+    dense = tmp_path / "dense"
+    assert main(["reconstruct", str(photos), "--work", str(base / "work"), "--dense-out", str(dense), *FAST]) == 0
+    rec = pycolmap.Reconstruction(str(dense / "sparse"))
+    model = pycolmap.Reconstruction(str(base / "model" / "sparse" / "0"))
+    assert rec.num_reg_images() == model.num_reg_images() == N_IMAGES
+    assert {c.model for c in rec.cameras.values()} == {pycolmap.CameraModelId.PINHOLE}
+    for image in rec.images.values():
+        assert (dense / "images" / image.name).is_file()
+        other = model.find_image_with_name(image.name)
+        np.testing.assert_allclose(image.cam_from_world().matrix(), other.cam_from_world().matrix(), atol=1e-9)
+    assert (dense / "stereo" / "patch-match.cfg").is_file()
+    assert main(["reconstruct", str(photos), "--work", str(base / "work"), "--dense-out", str(photos / "d"), *FAST]) == 2
+    assert main(["reconstruct", str(photos), "--work", str(base / "work"), "--model-out", str(tmp_path / "m"),
+                 "--dense-out", str(tmp_path / "m" / "dense"), *FAST]) == 2
+
+
+def test_masked_regions_have_no_keypoints_and_a_wrong_mask_is_named(photos: Path, tmp_path: Path, caplog) -> None:
+    """--masks: COLMAP's DIR/<image name>.png, black = masked. With the left half of every image masked, no
+    keypoint of keypoints.h5 or of the COLMAP database lies there, and the scene still registers."""
+    import cv2
+
+    from pipeline.io.keypoints_h5 import read_keypoints
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    width, height = 640, 480
+    for image in sorted(photos.iterdir()):
+        mask = np.full((height, width), 255, np.uint8)
+        mask[:, : width // 2] = 0
+        cv2.imwrite(str(masks / f"{image.name}.png"), mask)
+    work = tmp_path / "work"
+    assert main(["reconstruct", str(photos), "--work", str(work), "--masks", str(masks), *FAST]) == 0
+    (scene,) = [p.parent for p in work.rglob("keypoints.h5")]
+    keypoints = read_keypoints(scene / "keypoints.h5")
+    assert len(keypoints) == N_IMAGES and all(len(k) > 100 and np.rint(k[:, 0]).min() >= width // 2
+                                               for k in keypoints.values())
+    db = pycolmap.Database.open(str(scene / "database.db"))
+    try:
+        for image in db.read_all_images():
+            xy = db.read_keypoints(image.image_id)[:, :2]
+            assert len(xy) and xy[:, 0].min() >= width // 2  # COLMAP's corner origin: +0.5
+    finally:
+        db.close()
+    assert pycolmap.Reconstruction(str(scene / "sparse" / "0")).num_reg_images() == N_IMAGES
+    first = sorted(photos.iterdir())[0].name
+    cv2.imwrite(str(masks / f"{first}.png"), np.zeros((10, 10), np.uint8))
+    with caplog.at_level("ERROR"):
+        assert main(["reconstruct", str(photos), "--work", str(work), "--masks", str(masks), *FAST]) != 0
+    assert f"{first}.png: mask of 10x10 pixels for an image of 640x480" in caplog.text
+
+
+def test_added_photos_are_registered_into_the_model_and_the_old_cameras_barely_move(tmp_path: Path, caplog) -> None:
+    """The photos command run again after new photos appear in the folder: only the new pairs are matched, the
+    new images are registered into the model (its frame kept), the old cameras move by under 1% of the scene."""
+    scene = make_scene(tmp_path / "data", n_images=12, seed=5)
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for name in scene.names[:8]:
+        shutil.copy(scene.image_dir / name, photos / name)
+    model, work = tmp_path / "model", tmp_path / "work"
+    assert main(["reconstruct", str(photos), "--work", str(work), "--model-out", str(model), *FAST]) == 0
+    from pipeline.io.models import poses_by_name
+
+    before = poses_by_name(pycolmap.Reconstruction(str(model / "sparse" / "0")))
+    for name in scene.names[8:]:
+        shutil.copy(scene.image_dir / name, photos / name)
+    with caplog.at_level("INFO"):
+        assert main(["reconstruct", str(photos), "--work", str(work), "--model-out", str(model), *FAST]) == 0
+    assert "resuming: 28 of 66 pairs already matched" in caplog.text  # the 8 old images' pairs are not matched again
+    from pipeline.stages.cache import done_info
+
+    (mapped,) = work.rglob("mapped")
+    assert done_info(mapped)["grew"] == {"model": 8, "registered": 12, "images": 12}  # 8 kept, 4 registered into it
+    after = poses_by_name(pycolmap.Reconstruction(str(model / "sparse" / "0")))
+    assert set(after) == set(scene.names)
+    centres = {n: -R.T @ t for n, (R, t) in before.items()}
+    extent = np.ptp(np.array(list(centres.values())), axis=0).max()
+    moved = max(np.linalg.norm(-after[n][0].T @ after[n][1] - c) for n, c in centres.items())
+    assert moved < 0.01 * extent, moved / extent
+    # the new images sit where the ground truth says, in the model's frame (fitted on the old cameras)
+    labels = tmp_path / "data" / "train" / "train_labels.csv"
+    import pandas as pd
+
+    gt = {Path(r.image_path).name: np.array([float(v) for v in r.rotation_matrix.split(";")]).reshape(3, 3)
+          for r in pd.read_csv(labels).itertuples()}
+    ref = scene.names[0]
+    for name in scene.names[8:]:
+        rel = (after[name][0] @ after[ref][0].T) @ (gt[name] @ gt[ref].T).T
+        assert np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))) < 1.0, name

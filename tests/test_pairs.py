@@ -229,9 +229,15 @@ def test_topics_and_the_matcher_agree_on_where_topicfm_comes_from(tmp_path: Path
     for (weights, random_init), expected in cases.items():
         tconf = {**base, "weights": weights, "random_init": random_init}
         assert topicfm_source(tconf) == expected and topicfm_available(tconf) == (expected is not None)
-    config = load_config(None, ["matcher.name=topicfm", "matcher.topicfm.weights=missing.ckpt",
-                                "matcher.topicfm.random_init=true"])
+    from pipeline.config import with_values
+    from pipeline.matchers.provider import WeightsError
+
+    named = {"matcher.name": "topicfm", "matcher.topicfm.weights": "missing.ckpt", "matcher.topicfm.random_init": True}
+    config = with_values(load_config(None, []), named)  # as a config file names them
     assert MatcherProvider(config).get().name == "sift"  # the matcher falls back the same way
+    for asked in (["matcher.name=topicfm"], ["matcher.topicfm.weights=missing.ckpt"]):  # asked for on the command line
+        with pytest.raises(WeightsError, match="missing.ckpt.*asked for with"):
+            MatcherProvider(with_values(load_config(None, asked), named)).get()
 
 
 def test_unknown_strategy_or_key_is_a_clear_error(arc) -> None:

@@ -127,9 +127,13 @@ def test_readme_main_command_without_data_uses_the_embedded_scene(tmp_path: Path
 
 
 def test_missing_topicfm_weights_fall_back_to_sift_loudly(synth_root: Path, tmp_path: Path, caplog) -> None:
+    from pipeline.cli import main
+    from pipeline.config import with_values
+
     missing = tmp_path / "nowhere" / "topicfm_fast.ckpt"
-    config = load_config(None, [f"matcher.topicfm.weights={missing}", "matcher.sift.max_keypoints=1000",
-                                "matcher.sift.max_size=640"])
+    # as a config file names them (the default one, or kaggle.yaml without the weights attached): SIFT instead
+    config = with_values(load_config(None, ["matcher.sift.max_keypoints=1000", "matcher.sift.max_size=640"]),
+                         {"matcher.topicfm.weights": str(missing)})
     assert config["matcher"]["name"] == "topicfm"
     with caplog.at_level("WARNING"):
         summary = run(synth_root, tmp_path / "s.csv", config, work=tmp_path / "work", stop_after="matches")
@@ -141,6 +145,29 @@ def test_missing_topicfm_weights_fall_back_to_sift_loudly(synth_root: Path, tmp_
 
     recorded = json.loads((tmp_path / "work" / "summary.json").read_text())
     assert recorded["matcher_fallback"] == summary.matcher_fallback
+    # asked for on the command line: one line naming the file, exit 2, nothing matched
+    for asked in (["--matcher", "topicfm", "--set", f"matcher.topicfm.weights={missing}"],
+                  ["--set", f"matcher.topicfm.weights={missing}"]):
+        caplog.clear()
+        assert main(["reconstruct", str(synth_root), *asked, "--work", str(tmp_path / "asked")]) == 2
+        assert f"TopicFM weights not found at '{missing}'" in caplog.text
+        assert not list((tmp_path / "asked").rglob("matches.h5"))
+
+
+def test_a_scene_under_other_names_reuses_the_outputs_of_the_same_images(synth_root: Path, full_run) -> None:
+    """The photos command on the image folder of a scene a competition run just reconstructed, in the same work
+    folder: every stage's key is the same (content, not names), so each output is copied, none computed."""
+    summary, out = full_run
+    work = out.parent / "work"
+    folder = synth_root / "train" / "synthetic" / "box-scene" / "images"
+    again = run(folder, out.parent / "photos.csv", fast_config(), work=work)
+    (scene,) = again.scenes
+    assert scene.key != summary.scenes[0].key and scene.status.pop("images") == "computed"  # surveyed on every run
+    assert set(scene.status.values()) == {"cached"}, scene.status
+    assert scene.registered == summary.scenes[0].registered == N_IMAGES
+    first = work / "synthetic" / "box-scene" / "sparse" / "0" / "images.bin"
+    copies = [p for p in work.rglob("sparse/0/images.bin") if p != first]
+    assert copies and all(p.read_bytes() == first.read_bytes() for p in copies)
 
 
 def test_global_mapping_and_shared_camera_options(synth_root: Path, full_run, tmp_path: Path) -> None:

@@ -317,6 +317,28 @@ def test_isolated_calls_report_crashes_hangs_and_errors(tmp_path: Path, monkeypa
     assert err.value.errno == errno.ENOSPC and "writing x.db crashed" in str(err.value)
 
 
+def _steps(n: int) -> int:
+    for k in range(1, n + 1):
+        isolation.report_progress("mapping", k, n)
+    return n
+
+
+def test_a_childs_progress_moves_the_parents_bar_and_prints_nothing_else(capfd, monkeypatch) -> None:
+    """Mapping's progress (pycolmap's next-image callback in the child) reaches the parent as steps of one bar,
+    drawn on a terminal only; the step lines themselves never reach the output."""
+    stderr = isolation._ChildStderr(2)
+    stderr.feed(b"PIPELINE_PROGRESS mapping 3 10\nI20261220 02:09:57.570 1 f.cc:9] info\nPIPELINE_PROGRESS mapping 4 10\n")
+    assert stderr.bar is not None and (stderr.bar.n, stderr.bar.total) == (4, 10)
+    assert stderr.kept == ["I20261220 02:09:57.570 1 f.cc:9] info"]  # only the (hidden) COLMAP line is kept
+    stderr.close()
+    assert stderr.bar is None
+    assert isolation.run_isolated(_steps, (5,), "five steps") == 5
+    assert "PIPELINE_PROGRESS" not in capfd.readouterr().err
+    monkeypatch.delenv(isolation.CHILD_FLAG, raising=False)
+    isolation.report_progress("mapping", 1, 2)  # not in a child: nothing
+    assert capfd.readouterr().err == ""
+
+
 @pytest.mark.slow
 def test_leftovers_of_a_crashed_database_write_are_removed(scene6: Path, tmp_path: Path) -> None:
     out, work = tmp_path / "s.csv", tmp_path / "work"

@@ -126,3 +126,44 @@ def test_exact_merging_for_detector_keypoints(tmp_path: Path) -> None:
     assert info == {"keypoints": 4, "matches": 2}  # 0.5 px apart: kept apart without a grid
     keypoints.merge_keypoints(2.0, tmp_path / "m.h5", list(pairs), tmp_path / "k2.h5")
     assert len(read_keypoints(tmp_path / "k2.h5")["A"]) == 1
+
+
+def test_outputs_are_reused_by_key_only_from_inside_the_work_folder(tmp_path: Path) -> None:
+    import json
+
+    from pipeline.stages.cache import INDEX, is_done, mark_done, remember, reuse
+
+    work = tmp_path / "work"
+    first = work / "d" / "a" / "pairs.txt"
+    first.parent.mkdir(parents=True)
+    first.write_text("a.png b.png\n")
+    mark_done(first, "k1", pairs=1)
+    remember(work, first, "k1")
+    second = work / "e" / "b" / "pairs.txt"
+    second.parent.mkdir(parents=True)
+    assert reuse(work, second, "k2") is None and not second.exists()  # another key: nothing
+    assert reuse(work, second, "k1") == {"pairs": 1}
+    assert second.read_text() == first.read_text() and is_done(second, "k1")
+    # an index entry that leads out of the work folder (or to a changed output) is not followed
+    outside = tmp_path / "elsewhere" / "pairs.txt"
+    outside.parent.mkdir()
+    outside.write_text("x.png y.png\n")
+    mark_done(outside, "k3")
+    (work / INDEX / "pairs.txt.k3.json").write_text(json.dumps({"output": "../elsewhere/pairs.txt"}))
+    third = work / "f" / "c" / "pairs.txt"
+    third.parent.mkdir(parents=True)
+    assert reuse(work, third, "k3") is None and not third.exists()
+    first.write_text("changed\n")
+    assert reuse(work, third, "k1") is None and not third.exists()
+    # an index folder planted as a link is neither written through nor read
+    planted = tmp_path / "planted"
+    planted.mkdir()
+    other = tmp_path / "work2"
+    other.mkdir()
+    (other / INDEX).symlink_to(planted, target_is_directory=True)
+    inner = other / "d" / "pairs.txt"
+    inner.parent.mkdir()
+    inner.write_text("a.png b.png\n")
+    mark_done(inner, "k9")
+    remember(other, inner, "k9")
+    assert list(planted.iterdir()) == []

@@ -514,3 +514,37 @@ def test_turntable_scene_is_dark_lit_from_the_camera_and_reloads(tmp_path: Path)
     assert min(np.linalg.norm(c - centres[0]) for c in centres[1:]) > 1.0
     with pytest.raises(ValueError, match="turntable layout takes"):
         make_scene(tmp_path / "c", n_images=3, layout="turntable", cameras=2)
+
+
+def test_hard_turntable_look_is_darker_shadowed_and_deterministic(tmp_path: Path) -> None:
+    """The hard look (what real plaster captures add): a darker object than the plain turntable's, from the
+    same geometry; byte-identical on a rerun; only for the turntable layout."""
+    from pipeline.synth import make_scene
+
+    plain = make_scene(tmp_path / "plain", n_images=3, seed=1, size=(160, 120), layout="turntable", scene="tt")
+    hard = make_scene(tmp_path / "hard", n_images=3, seed=1, size=(160, 120), layout="turntable", scene="tt",
+                      look="hard")
+    again = make_scene(tmp_path / "again", n_images=3, seed=1, size=(160, 120), layout="turntable", scene="tt",
+                       look="hard")
+    for name in hard.names:
+        assert (hard.image_dir / name).read_bytes() == (again.image_dir / name).read_bytes()
+        p = cv2.imread(str(plain.image_dir / name), cv2.IMREAD_GRAYSCALE).astype(float)
+        h = cv2.imread(str(hard.image_dir / name), cv2.IMREAD_GRAYSCALE).astype(float)
+        on_object = p > 40  # the plain render's object pixels (the background is ~12 in both)
+        assert on_object.mean() > 0.05
+        assert h[on_object].mean() < 0.85 * p[on_object].mean()
+        np.testing.assert_allclose(hard.R[name], plain.R[name])  # the same cameras
+    with pytest.raises(ValueError, match="daylight look only"):
+        make_scene(tmp_path / "arc", n_images=3, look="hard")
+
+
+def test_a_plane_between_a_point_and_the_lamp_casts_a_shadow() -> None:
+    from pipeline.synth.geometry import Plane
+    from pipeline.synth.render import _shadowed
+
+    ground = Plane("ground", np.array([-1.0, -1.0, 0.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (2.0, 2.0), 0.01)
+    roof = Plane("roof", np.array([-0.2, -0.2, 1.0]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), (0.4, 0.4), 0.01)
+    points = np.array([[0.0, 0.0, 0.0], [0.9, 0.9, 0.0]])  # under the roof, and beside it
+    up = np.array([0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(_shadowed([ground, roof], 0, points, up), [True, False])
+    np.testing.assert_array_equal(_shadowed([ground, roof], 0, points, -up), [False, False])  # lamp below: nothing between

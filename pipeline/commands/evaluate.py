@@ -9,6 +9,7 @@ import json
 import logging
 import sys
 
+from pipeline.infra.invocation import program
 from pipeline.infra.paths import UnsafePathError, check_output
 from pipeline.io.atomic import write_text_atomic
 from pipeline.metrics.evaluate import METRICS, evaluate, format_table
@@ -21,7 +22,7 @@ LOG = logging.getLogger(__name__)
 def build_parser() -> argparse.ArgumentParser:
     """The ``evaluate`` command's argument parser."""
     parser = argparse.ArgumentParser(
-        prog="python -m pipeline evaluate",
+        prog=f"{program()} evaluate",
         description="Score an IMC submission against ground-truth labels with the IMC2022, IMC2023, IMC2024 or "
                     "IMC2025 metric; prints a per-scene Markdown table and the means.",
         epilog="Images match per scene on their path without any leading train/ or test/, <dataset>/, <scene>/ "

@@ -7,6 +7,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from pipeline.infra.invocation import program
 from pipeline.outputs.hloc_export import export_hloc
 
 logger = logging.getLogger(__name__)
@@ -14,7 +15,7 @@ logger = logging.getLogger(__name__)
 
 def cli(argv: list[str]) -> int:
     """``python -m pipeline export hloc --work SCENE_WORK --out DIR [--verified]``."""
-    p = argparse.ArgumentParser(prog="python -m pipeline export",
+    p = argparse.ArgumentParser(prog=f"{program()} export",
                                 description="A scene's keypoints and matches as hloc's features.h5 / matches.h5 / pairs.txt.")
     p.add_argument("format", choices=["hloc"], help="the file layout to write")
     p.add_argument("--work", required=True, type=Path, help="a scene's work folder: WORK/<dataset>/<scene>")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from pipeline.config import load_config
 from pipeline.infra.failures import terminate_on_sigterm
+from pipeline.infra.invocation import program
 from pipeline.infra.locks import run_lock
 from pipeline.infra.paths import check_output
 from pipeline.run.fmatrix import run
@@ -18,7 +19,7 @@ logger = logging.getLogger(__name__)
 
 def cli(argv: list[str]) -> int:
     """``python -m pipeline fmatrix --data DIR --out SUBMISSION.csv``."""
-    p = argparse.ArgumentParser(prog="python -m pipeline fmatrix", description="IMC2022: a fundamental matrix per test.csv pair.")
+    p = argparse.ArgumentParser(prog=f"{program()} fmatrix", description="IMC2022: a fundamental matrix per test.csv pair.")
     p.add_argument("--data", required=True, type=Path, help="folder with test.csv and test_images/")
     p.add_argument("--out", required=True, type=Path, help="submission CSV to write")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")

@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from pipeline.config import load_config
+from pipeline.infra.invocation import program
 from pipeline.infra.paths import check_output
 from pipeline.io.images import list_images
 from pipeline.io.pairs_file import write_pairs
@@ -17,7 +18,7 @@ logger = logging.getLogger(__name__)
 
 def cli(argv: list[str]) -> int:
     """``python -m pipeline pairs --images DIR --out pairs.txt [--config ...] [--set ...]``."""
-    parser = argparse.ArgumentParser(prog="python -m pipeline pairs", description="Select image pairs of one scene.")
+    parser = argparse.ArgumentParser(prog=f"{program()} pairs", description="Select image pairs of one scene.")
     parser.add_argument("--images", required=True, type=Path, help="folder of images")
     parser.add_argument("--out", required=True, type=Path, help="pairs file to write")
     parser.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
 from pathlib import Path
@@ -15,6 +16,7 @@ from pipeline.infra.failures import (
     fatal_io_error,
     terminate_on_sigterm,
 )
+from pipeline.infra.invocation import program
 from pipeline.infra.locks import run_lock
 from pipeline.run.budget import TimeBudget, budget_seconds
 from pipeline.run.results import STAGES
@@ -27,7 +29,7 @@ logger = logging.getLogger(__name__)
 def build_parser() -> argparse.ArgumentParser:
     """The ``reconstruct`` command's options."""
     p = argparse.ArgumentParser(
-        prog="python -m pipeline reconstruct",
+        prog=f"{program()} reconstruct",
         description="Reconstruct a folder of photos, IMC2023 / IMC2024 scenes or IMC2025 datasets into COLMAP models, "
                     "and write an IMC submission. Example: python -m pipeline reconstruct photos/ --model-out model/",
     )
@@ -40,6 +42,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model-out", type=Path, default=None, metavar="MODEL",
                    help="also write each scene's models here: sparse/<k> (COLMAP binary and text, largest first), "
                         "points.ply, view.png, view.html (turn it with the mouse) and summary.txt")
+    p.add_argument("--dense-out", type=Path, default=None, metavar="DIR",
+                   help="also hand each scene's largest model to dense reconstruction: undistorted images and the model "
+                        "as COLMAP's patch_match_stereo and OpenMVS's InterfaceCOLMAP read them (docs/offline.md)")
+    p.add_argument("--masks", default=None, metavar="DIR",
+                   help="COLMAP-style masks: DIR/<image name>.png, black where nothing may be matched ({dataset} and "
+                        "{scene} in DIR are each scene's); the same as --set masks.folder=DIR")
     p.add_argument("--model-overwrite", action="store_true",
                    help="let --model-out replace files in a folder this project did not write (refused otherwise)")
     p.add_argument("--config", default=None, help="YAML config (default configs/default.yaml)")
@@ -79,6 +87,8 @@ def cli(argv: list[str]) -> int:
     overrides = list(args.overrides)
     if args.matcher:
         overrides.append(f"matcher.name={args.matcher}")
+    if args.masks is not None:
+        overrides.append(f"masks.folder={json.dumps(args.masks)}")  # JSON: a YAML string whatever the path holds
     terminate_on_sigterm()
     started = time.monotonic()
     # Bad input, a busy folder, Ctrl-C and SIGTERM: one line and the exit code (pipeline.cli.run_command).
@@ -96,7 +106,8 @@ def cli(argv: list[str]) -> int:
                 plan = plan_run(data, args.work, args.split, args.scenes)
                 budget = TimeBudget(total - (time.monotonic() - started), {u.key: len(u.names) for u in plan.units})
             summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
-                          fresh=args.fresh, budget=budget, model_out=args.model_out, model_overwrite=args.model_overwrite)
+                          fresh=args.fresh, budget=budget, model_out=args.model_out, model_overwrite=args.model_overwrite,
+                          dense_out=args.dense_out)
     except OSError as exc:
         message = fatal_io_error(exc)
         if message is None:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from pipeline.config import load_config
 from pipeline.infra.failures import InputError, terminate_on_sigterm
+from pipeline.infra.invocation import program
 from pipeline.infra.locks import run_lock
 from pipeline.infra.runtime import seed_everything, set_colmap_log_level
 from pipeline.matchers.provider import MatcherProvider
@@ -28,7 +29,7 @@ logger = logging.getLogger(__name__)
 
 def cli(argv: list[str]) -> int:
     """Run the stage; print its status and output."""
-    p = argparse.ArgumentParser(prog="python -m pipeline stage", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=f"{program()} stage", description=__doc__.split("\n\n")[0])
     p.add_argument("name", choices=STAGES, help="the stage to run")
     p.add_argument("--work", required=True, type=Path, help="a scene's work folder: WORK/<dataset>/<scene>")
     p.add_argument("--config", default=None, help="YAML config (default: the config.yaml the scene ran with)")

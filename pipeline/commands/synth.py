@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pipeline.infra.invocation import program
 from pipeline.infra.paths import check_claim, claim
 from pipeline.synth.files import make_scene
 from pipeline.synth.imc2025 import make_imc2025
@@ -47,7 +48,7 @@ def _parse_rotations(text: str) -> float | list[int] | dict[int, int]:
 def cli(argv: list[str]) -> int:
     """``python -m pipeline synth``: render the synthetic scene (see the ``pipeline.synth`` docstring)."""
     parser = argparse.ArgumentParser(
-        prog="python -m pipeline synth",
+        prog=f"{program()} synth",
         description="Render a synthetic piecewise-planar scene with exact ground truth in Kaggle IMC2023 layout "
                     "(or, with --imc2025, a flat IMC2025 dataset mixing several scenes and distractors).",
     )
@@ -66,6 +67,9 @@ def cli(argv: list[str]) -> int:
     hard.add_argument("--layout", choices=["arc", "turntable"], default="arc",
                       help="turntable: a low-texture object on a dark background seen from a ring, the lamp turning "
                            "with the camera (with --texture, --rotate-views and --focal-scale; not with --imc2025)")
+    hard.add_argument("--look", choices=["turntable", "hard"], default=None,
+                      help="with --layout turntable: hard renders it as real captures of small plaster objects look "
+                           "(darker, a sheen on every face, cast shadows, a soft lens, JPEG)")
     hard.add_argument("--rotate-views", type=_parse_rotations, default=None, metavar="SPEC",
                       help="roll views by 90/180/270 degrees: a fraction (0.25), indices (1,4) or index:deg (1:90)")
     hard.add_argument("--cameras", type=int, default=1, help="intrinsics groups (view i in group i %% N, focal 1x..0.7x)")
@@ -86,8 +90,10 @@ def cli(argv: list[str]) -> int:
     options = {"texture": args.texture, "rotate_views": args.rotate_views, "cameras": args.cameras,
                "wide_baseline": args.wide_baseline}
     if args.imc2025 and (args.gap or args.principal_offset != (0.0, 0.0) or args.focal_scale != 1.0
-                         or args.layout != "arc"):
-        parser.error("--gap, --principal-offset, --focal-scale and --layout are for one scene, not with --imc2025")
+                         or args.layout != "arc" or args.look):
+        parser.error("--gap, --principal-offset, --focal-scale, --layout and --look are for one scene, not with --imc2025")
+    if args.look and args.layout != "turntable":
+        parser.error("--look is for --layout turntable")
     if not 0.0 <= args.gap < 360.0:  # also rejects nan
         parser.error(f"--gap must be in [0, 360) degrees, got {args.gap}")
     check_claim(args.out, KIND, "--out")  # never over files this command did not write (one line, exit 2)
@@ -101,5 +107,5 @@ def cli(argv: list[str]) -> int:
         make_scene(args.out, n_images=12 if args.images is None else args.images, seed=args.seed,
                    size=(640, 480) if args.size is None else args.size, dataset=args.dataset, scene=args.scene,
                    gap_deg=args.gap, principal_offset=args.principal_offset, focal_scale=args.focal_scale,
-                   layout=args.layout, **options)
+                   layout=args.layout, look=args.look, **options)
     return 0

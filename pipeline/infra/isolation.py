@@ -43,9 +43,11 @@ from typing import Any
 
 logger = logging.getLogger(__name__)
 
+CHILD_FLAG = "PIPELINE_ISOLATED_CHILD"  # set in a child's environment: its progress goes to the parent
 LOW_DISK_BYTES = 64 << 20  # a child that crashed with less free space than this: the disk was full
 GLOG_LINE = re.compile(r"^([IWEF])(?:\d{4}){1,2} \d\d:\d\d:\d\d\.\d+ +\d+ ([^\]]*)\] ?(.*)$")  # I20261220 02:09:57.57 1 f.cc:9] text
 PY_LOG_LINE = re.compile(r"^\d\d:\d\d:\d\d (DEBUG|INFO|WARNING|ERROR|CRITICAL) ")  # the child's logging format
+PROGRESS_LINE = re.compile(r"^PIPELINE_PROGRESS (\S+) (\d+) (\d+)$")  # a step of the child's work: desc, done, total
 COLMAP_LEVELS = {"I": 0, "W": 1, "E": 2, "F": 3}
 colmap_logger = logging.getLogger("pipeline.colmap")
 
@@ -77,6 +79,7 @@ class _ChildStderr:
         self.shown = False  # whether the current glog message (and its continuation lines) is passed on
         self.kept: list[str] = []
         self.last_error = ""
+        self.bar: Any = None  # the progress bar the child's steps move (pipeline.infra.progress: terminals only)
 
     def feed(self, chunk: bytes) -> None:
         """Take a chunk of output (b"" at the end: flush what is left)."""
@@ -88,6 +91,17 @@ class _ChildStderr:
             self._line(raw.decode("utf-8", "replace").rstrip("\r"))
 
     def _line(self, line: str) -> None:
+        step = PROGRESS_LINE.match(line)
+        if step:
+            desc, done, total = step.group(1), int(step.group(2)), int(step.group(3))
+            if self.bar is None:
+                from pipeline.infra.progress import progress
+
+                self.bar = progress(total=total, desc=desc, unit="image")
+            self.bar.total = max(total, done)
+            self.bar.n = done
+            self.bar.refresh()
+            return
         glog = GLOG_LINE.match(line)
         if glog:
             level = COLMAP_LEVELS[glog.group(1)]
@@ -109,6 +123,20 @@ class _ChildStderr:
 
     def _keep(self, line: str) -> None:
         self.kept = [*self.kept[-39:], line]
+
+    def close(self) -> None:
+        """Remove the progress bar, if the child drew one."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def report_progress(desc: str, done: int, total: int) -> None:
+    """In a child of :func:`run_isolated`: move the parent's progress bar ``desc`` to ``done`` of ``total`` (a
+    line on stderr that the parent reads; elsewhere nothing)."""
+    if os.environ.get(CHILD_FLAG):
+        sys.stderr.write(f"PIPELINE_PROGRESS {desc} {int(done)} {int(total)}\n")
+        sys.stderr.flush()
 
 
 def _read_all(fd: int, err_fd: int, stderr: _ChildStderr, deadline: float | None) -> bytes:
@@ -164,7 +192,7 @@ def run_isolated(fn: Callable[..., Any], args: tuple, what: str, timeout: float 
     try:
         proc = subprocess.Popen([sys.executable, "-m", "pipeline.infra.isolation", str(write_fd), str(os.getpid())],
                                 stdin=subprocess.PIPE, stderr=subprocess.PIPE, pass_fds=(write_fd,),
-                                env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+                                env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path), CHILD_FLAG: "1"})
     except BaseException:
         os.close(read_fd)
         os.close(write_fd)
@@ -192,6 +220,7 @@ def run_isolated(fn: Callable[..., Any], args: tuple, what: str, timeout: float 
     finally:
         os.close(read_fd)
         proc.stderr.close()
+        stderr.close()
     if stderr.kept:
         logger.debug("%s: the child's other output:\n%s", what, "\n".join(stderr.kept))
     full = disk is not None and shutil.disk_usage(Path(disk)).free < LOW_DISK_BYTES

@@ -34,14 +34,17 @@ def names_to_pair(name0: str, name1: str) -> str:
 
 
 def write_features(path: Path, keypoints: dict[str, np.ndarray], scores: dict[str, np.ndarray],
-                   sizes: dict[str, tuple[int, int]]) -> None:
-    """Write ``features.h5`` atomically (keypoints and scores per image, its (width, height))."""
+                   sizes: dict[str, tuple[int, int]], descriptors: dict[str, np.ndarray] | None = None) -> None:
+    """Write ``features.h5`` atomically (keypoints and scores per image, its (width, height), and, where given,
+    its descriptors as hloc stores them: (dimension, N) float32)."""
     with h5_atomic(path) as fh:
         for name in sorted(keypoints):
             group = fh.require_group(name)
             group.create_dataset("keypoints", data=np.asarray(keypoints[name], np.float32))
             group.create_dataset("scores", data=np.asarray(scores[name], np.float32))
             group.create_dataset("image_size", data=np.asarray(sizes[name], np.int64))
+            if descriptors is not None and name in descriptors:
+                group.create_dataset("descriptors", data=np.asarray(descriptors[name], np.float32).T)
 
 
 def write_matches(path: Path, matches: dict[Pair, np.ndarray], scores: dict[Pair, np.ndarray],

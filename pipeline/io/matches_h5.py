@@ -153,6 +153,13 @@ def _signature_of(path: Path) -> str | None:
         return None
 
 
+def read_signature(path: Path) -> dict:
+    """The ``signature`` attribute of a matches file: the settings of the matcher that wrote it."""
+    with read_h5(path) as fh:
+        value = json.loads(str(fh.attrs.get("signature", "{}")))
+    return value if isinstance(value, dict) else {}
+
+
 def read_facts(path: Path) -> dict:
     """The ``facts`` attribute of a matches file (see the module docstring)."""
     with read_h5(path) as fh:

@@ -1,16 +1,18 @@
 """The run's matcher: built once from the config, rebuilt only when its settings change, with the
-documented fallback to SIFT when the TopicFM weights file is missing."""
+documented fallback to SIFT when the TopicFM weights file a config names is missing (one the user asked for
+on the command line is an error instead: exit 2)."""
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
 
-from pipeline.config import ConfigError
+from pipeline.config import ConfigError, asked_keys
 from pipeline.infra.failures import InputError
 from pipeline.io.digest import stage_key
 from pipeline.matchers import load_matcher
 from pipeline.matchers.base import Matcher
+from pipeline.matchers.refine import refined
 
 logger = logging.getLogger(__name__)
 
@@ -47,9 +49,11 @@ class MatcherProvider:
     def get(self, config: dict | None = None) -> Matcher:
         """The matcher for ``config`` (default: the run's config)."""
         conf = (config or self.config)["matcher"]
-        key = stage_key(conf["name"], conf[conf["name"]], conf["sift"])  # only what the matcher reads
+        key = stage_key(conf["name"], conf[conf["name"]], conf["sift"], conf["second_size"], conf["crops"])  # what it reads
         if self._matcher is None or key != self._key:
-            self._matcher, self._key = self._build(conf), key
+            base = self._build(conf)
+            self._matcher = base if base.name == "hloc" else refined(base, conf["second_size"], conf["crops"])
+            self._key = key
         return self._matcher
 
     def _build(self, conf: dict) -> Matcher:
@@ -68,6 +72,12 @@ class MatcherProvider:
                 raise WeightsError(f"cannot use the TopicFM weights (matcher.topicfm.weights): {message}") from None
         if source == "random":
             return load_matcher("topicfm", **tconf)  # benchmarks: published widths, random weights
+        asked = asked_keys(self.config) & {"matcher.name", "matcher.topicfm.weights"}
+        if asked:  # the user asked for TopicFM, or named its file, on the command line: never SIFT instead
+            how = " and ".join(f"--set {k}" if k.endswith("weights") else "--matcher topicfm" for k in sorted(asked))
+            raise WeightsError(f"TopicFM weights not found at '{weights}' (matcher.topicfm.weights), asked for with "
+                               f"{how}: put topicfm_fast.ckpt / topicfm_plus.ckpt there or name the file with "
+                               "--set matcher.topicfm.weights=PATH")
         message = (f"TopicFM weights not found at '{weights}' (config key matcher.topicfm.weights): "
                    "falling back to SIFT")
         if self.fallback != message:

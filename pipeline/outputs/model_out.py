@@ -8,7 +8,10 @@ For one scene, ``MODEL`` receives:
 * ``view.png`` (a 3D picture of the cameras and points, needs no browser) and ``view.html`` (the same,
   turnable with the mouse: one self-contained file, :mod:`pipeline.outputs.viewer_html`);
 * ``summary.json`` and ``summary.txt``: per model, registered images, points, mean reprojection error,
-  mean track length and observations per image.
+  mean track length and observations per image;
+* ``source.json``: the scene's work folder and image folder (``python -m pipeline localize`` reads them);
+* ``gps.json`` (``gps.align``): whether the models were put in metres east-north-up by their images' EXIF GPS
+  (:mod:`pipeline.sfm.gps_align`), why not, the frame's origin and each image's residual in metres.
 
 A scene that gave no model leaves its folder as an earlier run left it.
 
@@ -33,13 +36,16 @@ import pycolmap
 
 from pipeline.infra.paths import MARKER, UnsafePathError, check_claim, claim, inside, is_within, remove_tree
 from pipeline.io.atomic import write_text_atomic
+from pipeline.io.gps import read_gps
+from pipeline.io.limits import read_json
 from pipeline.io.models import largest_first, load_models
 from pipeline.outputs.viewer_html import write_viewer
 from pipeline.outputs.visualize import model_geometry, plot_model_3d
+from pipeline.sfm.gps_align import align_to_gps
 
 logger = logging.getLogger(__name__)
 
-WRITTEN = ("sparse", "points.ply", "view.png", "view.html", "summary.json", "summary.txt")
+WRITTEN = ("sparse", "points.ply", "view.png", "view.html", "summary.json", "summary.txt", "source.json", "gps.json")
 KIND = "model"  # the marker's kind (pipeline.infra.paths.claim)
 STAGING_PREFIX = ".model-partial-"
 
@@ -73,13 +79,14 @@ def model_stats(index: int, rec: pycolmap.Reconstruction, images: int) -> ModelS
 
 
 def check_model_out(model_out: Path, data: Path, work: Path, out: Path | None = None, unit_keys: list[str] = (),
-                    unit_folders: list[Path] = (), overwrite: bool = False) -> None:
+                    unit_folders: list[Path] = (), overwrite: bool = False, what: str = "--model-out",
+                    kind: str = KIND) -> None:
     """UnsafePathError, before any work, when ``--model-out`` cannot take the models: it lies inside the
     input (its files would be read as photos on the next run), holds the work folder or the input, lies in
     a unit's work folder, is a file, is or holds (where a model file goes) the submission ``out``, holds files
     this project did not write (unless ``overwrite``), or a dataset of ``unit_keys`` (``dataset/scene`` or
-    the IMC2025 dataset) would be written where a model file goes (a dataset named ``summary.txt``)."""
-    what = "--model-out"
+    the IMC2025 dataset) would be written where a model file goes (a dataset named ``summary.txt``). ``what`` and
+    ``kind``: the option and the marker's kind (``--dense-out`` is checked the same way)."""
     if is_within(model_out, data):
         raise UnsafePathError(f"{what} {model_out}: lies inside the input folder {data}; choose a folder outside it")
     if is_within(work, model_out) or is_within(data, model_out):
@@ -88,7 +95,7 @@ def check_model_out(model_out: Path, data: Path, work: Path, out: Path | None = 
         if is_within(model_out, folder) or is_within(folder, model_out):
             raise UnsafePathError(f"{what} {model_out}: overlaps the work folder {folder} of a scene; choose a folder "
                                   "outside it")
-    check_claim(model_out, KIND, what, overwrite)
+    check_claim(model_out, kind, what, overwrite)
     firsts = {k.split("/")[0] for k in unit_keys} if len(unit_keys) > 1 or any("/" not in k for k in unit_keys) else set()
     clash = sorted(firsts & {*WRITTEN, MARKER, ".lock"})
     if clash:
@@ -101,6 +108,22 @@ def check_model_out(model_out: Path, data: Path, work: Path, out: Path | None = 
             first = Path(out).resolve().relative_to(Path(model_out).resolve()).parts[0]
             if first in {*WRITTEN, MARKER} | firsts:
                 raise UnsafePathError(f"{what} {model_out}: the submission --out {out} lies where a model file goes")
+
+
+def growable_model(model_out: Path, image_dir: Path) -> Path | None:
+    """``model_out``'s largest model when a run on the same photo folder wrote it (its ``source.json`` names that
+    folder): the model new photos of the folder are added to (``mapping.grow_from``); else None."""
+    source = model_out / "source.json"
+    sparse = model_out / "sparse" / "0"
+    if not source.is_file() or source.is_symlink() or not (sparse / "images.bin").is_file():
+        return None
+    try:
+        said = read_json(source)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(said, dict) or said.get("images") != str(Path(image_dir).resolve()):
+        return None
+    return sparse
 
 
 def clean_staging(model_out: Path) -> None:
@@ -125,14 +148,34 @@ def _text_safe(rec: pycolmap.Reconstruction) -> tuple[pycolmap.Reconstruction, i
     return copy, len(bad)
 
 
+def _gps_aligned(models: dict, image_dir: Path, gps_conf: dict, title: str) -> dict | None:
+    """Each model moved into metres east-north-up by its images' EXIF GPS where it can be (``gps`` config,
+    :mod:`pipeline.sfm.gps_align`); what was found for ``sparse/0`` (None when alignment is off)."""
+    if not gps_conf.get("align"):
+        return None
+    names = sorted({im.name for rec in models.values() for im in rec.images.values()})
+    gps = {n: p for n in names if (p := read_gps(image_dir / n)) is not None}
+    if not gps:
+        return {"aligned": False, "reason": "no image has EXIF GPS"}
+    report = None
+    for index, rec in models.items():
+        found = align_to_gps(rec, gps, float(gps_conf["max_error_m"]), float(gps_conf["min_share"]))
+        if index == 0:
+            report = asdict(found)
+            logger.info("%s: GPS: %s", title, ("model in metres east-north-up: " if found.aligned else "not aligned: ")
+                        + found.reason)
+    return report
+
+
 def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: str,
-                protect: list[Path] = ()) -> list[ModelStats]:
+                protect: list[Path] = (), gps_conf: dict | None = None) -> list[ModelStats]:
     """Write the models of ``sparse`` (a scene's ``WORK/.../sparse``) into ``out`` as the module docstring
     says; ``images``: how many the scene has; returns the statistics of each model, largest first."""
     models = largest_first(load_models(sparse))
     if not models:  # what an earlier run wrote there stays: a failed rerun never leaves less
         logger.warning("%s: no model was reconstructed; %s is left as it was", title, out)
         return []
+    gps_report = _gps_aligned(models, image_dir, gps_conf or {}, title)
     out.mkdir(parents=True, exist_ok=True)
     staging = inside(out, f"{STAGING_PREFIX}{os.getpid()}", what="the model staging folder")
     remove_tree(staging, out, protect)
@@ -157,6 +200,11 @@ def write_model(sparse: Path, image_dir: Path, out: Path, images: int, title: st
                                                              f"{rec.num_points3D()} points", geometry=geometry)
             write_viewer(rec, staging / "view.html", title, geometry=geometry)
     (staging / "summary.json").write_text(json.dumps({"scene": title, "models": [asdict(s) for s in stats]}, indent=1))
+    if gps_report is not None:
+        (staging / "gps.json").write_text(json.dumps(gps_report, indent=1))
+    # where the scene's work folder is: python -m pipeline localize finds its config and images from it
+    (staging / "source.json").write_text(json.dumps({"work": str(Path(sparse).resolve().parent),
+                                                     "images": str(Path(image_dir).resolve())}, indent=1))
     (staging / "summary.txt").write_text("\n".join([title, *(s.line() for s in stats)]) + "\n")
     for name in WRITTEN:  # each file replaced whole; an old model's extra files go with it
         target = out / name
@@ -182,7 +230,8 @@ def model_units(results: list, image_dirs: dict[str, Path]) -> list[tuple[str, P
     return units
 
 
-def write_models(units: list[tuple[str, Path, Path, int]], model_out: Path, protect: list[Path] = ()) -> dict[str, list[ModelStats]]:
+def write_models(units: list[tuple[str, Path, Path, int]], model_out: Path, protect: list[Path] = (),
+                 gps_conf: dict | None = None) -> dict[str, list[ModelStats]]:
     """``units``: (key, sparse folder, image folder, images) per scene; one scene writes into ``model_out``
     itself, several into ``model_out/<key>``. Returns the statistics per key; writes ``model_out/summary.txt``
     too when there are several. ``model_out`` gets this project's marker first."""
@@ -191,7 +240,7 @@ def write_models(units: list[tuple[str, Path, Path, int]], model_out: Path, prot
         claim(model_out, KIND)
     for key, sparse, image_dir, images in units:
         target = model_out if len(units) == 1 else inside(model_out, *key.split("/"), what=f"the model folder of {key}")
-        found[key] = write_model(sparse, image_dir, target, images, key, protect)
+        found[key] = write_model(sparse, image_dir, target, images, key, protect, gps_conf)
         for s in found[key]:
             logger.info("%s: %s", key, s.line())
     if len(units) > 1:

@@ -18,7 +18,7 @@ _PAGE = """<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>{title}</title>
 <style>body{{margin:0;background:#111;color:#ddd;font:13px sans-serif}}#info{{position:absolute;left:8px;top:6px}}
 canvas{{display:block;width:100vw;height:100vh;cursor:grab}}</style></head>
-<body><div id="info">{title}: {cameras} cameras, {points} points. Drag to turn, wheel to zoom, shift-drag to move.</div>
+<body><div id="info">{title}: {cameras} cameras, {points} points{drawn}. Drag to turn, wheel to zoom, shift-drag to move.</div>
 <canvas id="view"></canvas>
 <script id="model" type="application/json">{data}</script>
 <script>
@@ -93,6 +93,9 @@ def write_viewer(rec: pycolmap.Reconstruction, path: str | Path, title: str,
     """Write the page for ``rec`` to ``path`` (atomically) and return the path."""
     data = viewer_data(rec, geometry=geometry)
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")  # the JSON cannot close its script tag
-    page = _PAGE.format(title=html.escape(title), cameras=len(data["centres"]), points=len(data["points"]), data=text)
+    total, shown = rec.num_points3D(), len(data["points"])
+    drawn = "" if shown == total else f" ({shown:,} drawn: the far 2% and, beyond 30,000, a sample left out)"
+    page = _PAGE.format(title=html.escape(title), cameras=len(data["centres"]), points=f"{total:,}", drawn=drawn,
+                        data=text)
     write_text_atomic(Path(path), page)
     return Path(path)

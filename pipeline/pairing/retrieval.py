@@ -29,12 +29,35 @@ SEED = 0
 
 def local_descriptors(image_dir: Path, names: list[str], max_size: int, max_keypoints: int) -> list[np.ndarray]:
     """RootSIFT descriptors (float32 (n, 128), unit L2 norm) of every image, at ``max_size``."""
+    return local_descriptors_at([Path(image_dir) / name for name in names], max_size, max_keypoints)
+
+
+def local_descriptors_at(paths: list[Path], max_size: int, max_keypoints: int) -> list[np.ndarray]:
+    """:func:`local_descriptors` of the image files ``paths``."""
     sift = SiftMatcher(max_size=max_size, max_keypoints=max_keypoints, root_sift=True)
     out = []
-    for name in names:
-        desc = sift.extract(read_image(Path(image_dir) / name)).descriptors
+    for path in paths:
+        desc = sift.extract(read_image(path)).descriptors
         out.append(desc / (np.linalg.norm(desc, axis=1, keepdims=True) + 1e-12))
     return out
+
+
+def nearest_images(database: list[Path], queries: list[Path], conf: dict, k: int) -> list[list[int]]:
+    """For each query image, the indices of the ``k`` database images most similar to it by VLAD (vocabulary
+    learned on the database images; ``conf``: ``pairs.retrieval``), most similar first."""
+    size, count = int(conf["max_size"]), int(conf["max_keypoints"])
+    local = local_descriptors_at(database, size, count)
+    rng = np.random.default_rng(SEED)
+    per_image = max(1, KMEANS_SAMPLES // max(1, len(database)))
+    sample = np.concatenate([d[np.sort(rng.choice(len(d), per_image, replace=False))] if len(d) > per_image else d
+                             for d in local])
+    if len(sample) == 0:
+        return [list(range(min(k, len(database)))) for _ in queries]
+    centres = kmeans(sample, min(int(conf["vocabulary_size"]), len(sample)), KMEANS_ITERS, SEED)
+    db = np.stack([vlad(d, centres) for d in local])
+    query = np.stack([vlad(d, centres) for d in local_descriptors_at(queries, size, count)])
+    sim = query @ db.T
+    return [list(np.argsort(-row, kind="stable")[:k]) for row in sim]
 
 
 def _sq_distances(x: np.ndarray, centres: np.ndarray) -> np.ndarray:

@@ -157,7 +157,7 @@ def reconstruct_dataset(data: DatasetInput, work: Path, config: dict, context: C
     ``context.deadline`` is the time budget's share of the dataset, shared by every scene run."""
     t0 = time.perf_counter()
     conf = dataset_config(config)
-    context = Context(conf, context.matchers, context.deadline)
+    context = Context(conf, context.matchers, context.deadline, context.work)
     result = DatasetResult(data.dataset, len(data.names))
     split = bool(conf["imc2025"]["split_components"]) and _reaches(stop_after, "database")
     whole_work = work / "all"

@@ -47,7 +47,8 @@ class SceneResult:
     def one_line(self) -> str:
         """The log line of a finished scene: registered images, stage times, the model folder."""
         times = ", ".join(f"{k} {v:.1f}s" for k, v in self.times.items())
-        return f"{self.registered}/{self.images} registered ({times})" + (f"; model {self.model_dir}" if self.model_dir else "")
+        model = f"; model {self.model_dir}" if self.model_dir else ""
+        return f"{self.registered}/{self.images} registered; time per stage: {times}{model}"
 
     def table_row(self) -> str:
         """The scene's row of the summary table (the time of each stage is in the log line and summary.json)."""

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipeline.config import given_keys, with_values
 from pipeline.imc2025.layout import detect_imc2025
 from pipeline.imc2025.submission import read_previous_imc2025, write_imc2025_submission
 from pipeline.infra.failures import fatal_io_error
@@ -53,8 +54,10 @@ from pipeline.labels import find_labels, score
 from pipeline.layout import detect_layout, imc2025_split
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.metrics.imc2025 import OUTLIERS
+from pipeline.outputs.dense_out import KIND as DENSE_KIND
+from pipeline.outputs.dense_out import write_dense_all
 from pipeline.outputs.model_out import KIND as MODEL_KIND
-from pipeline.outputs.model_out import check_model_out, clean_staging, model_units, write_models
+from pipeline.outputs.model_out import check_model_out, clean_staging, growable_model, model_units, write_models
 from pipeline.outputs.submission import read_previous_submission, write_submission
 from pipeline.run.budget import TimeBudget
 from pipeline.run.datasets import DatasetResult, reconstruct_dataset
@@ -182,7 +185,8 @@ def plan_run(data: str | Path, work: str | Path, split: str | None = None, only:
 
 def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "work", scenes: list[str] | None = None,
         split: str | None = None, stop_after: str | None = None, fresh: bool = False,
-        budget: TimeBudget | None = None, model_out: str | Path | None = None, model_overwrite: bool = False) -> RunSummary:
+        budget: TimeBudget | None = None, model_out: str | Path | None = None, model_overwrite: bool = False,
+        dense_out: str | Path | None = None) -> RunSummary:
     """Reconstruct every unit of ``data`` (see the module docstring) and write the submission ``out``.
 
     ``scenes``: only these scenes (``dataset/scene`` or ``scene``; IMC2025: datasets); ``split``: train or
@@ -190,7 +194,8 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
     stages are cleared before it is redone (its rows are replaced only once it is); ``budget``: the time
     budget that gives each unit its config and deadline (:class:`pipeline.run.budget.TimeBudget`); ``model_out``:
     where each scene's models are written at the end (:mod:`pipeline.outputs.model_out`; not with ``stop_after``), checked
-    before any work (``model_overwrite``: it may hold files this project did not write).
+    before any work (``model_overwrite``: it may hold files this project did not write); ``dense_out``: where each
+    scene's largest model is handed to dense reconstruction (:mod:`pipeline.outputs.dense_out`), checked the same way.
     """
     t0 = time.perf_counter()
     work, out, data = Path(work), Path(out), Path(data)
@@ -209,10 +214,20 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
         if model_out is not None:
             check_model_out(Path(model_out), data, work, out, [u.key for u in plan.units], [u.folder for u in plan.units],
                             model_overwrite)
+        if dense_out is not None:
+            check_model_out(Path(dense_out), data, work, out, [u.key for u in plan.units], [u.folder for u in plan.units],
+                            model_overwrite, what="--dense-out", kind=DENSE_KIND)
+            if model_out is not None and (is_within(dense_out, model_out) or is_within(model_out, dense_out)):
+                raise UnsafePathError(f"--dense-out {dense_out} and --model-out {model_out} overlap; give each its own folder")
         held.enter_context(run_lock(work, out))  # the submission's lock, once --out is known to be safe
         if model_out is not None and stop_after is None:  # marked as this project's, locked, a killed run's staging gone
             held.enter_context(run_lock(claim(Path(model_out), MODEL_KIND), what="model folder"))
             clean_staging(Path(model_out))
+        if model_out is not None and stop_after is None and len(plan.units) == 1 and plan.kind != "imc2025":
+            grow = growable_model(Path(model_out), plan.units[0].image_dir)
+            if grow is not None and "mapping.grow_from" not in given_keys(config):
+                logger.info("--model-out %s holds the model of this photo folder: new photos are added to it", model_out)
+                config = with_values(config, {"mapping.grow_from": str(grow.resolve())})
         matchers = start_run(config, work)
         # Kept until each unit is redone (with fresh too): a killed rerun never leaves fewer rows than before.
         entries = plan.read_previous(out)
@@ -232,7 +247,11 @@ def run(data: str | Path, out: str | Path, config: dict, work: str | Path = "wor
             logger.warning("--model-out %s: nothing written, the run stopped after %s", model_out, stop_after)
         elif model_out is not None:
             units = model_units(results, {u.key: u.image_dir for u in plan.units})
-            summary.models = write_models(units, Path(model_out), plan.guarded)
+            summary.models = write_models(units, Path(model_out), plan.guarded, config["gps"])
+        if dense_out is not None and stop_after is None:
+            with run_lock(claim(Path(dense_out), DENSE_KIND), what="dense folder"):
+                units = model_units(results, {u.key: u.image_dir for u in plan.units})
+                write_dense_all(units, Path(dense_out), plan.guarded, config["run"]["colmap_timeout_s"])
         write_text_atomic(work / "summary.json", json.dumps(summary.to_json(), indent=1, sort_keys=True))
     return summary
 
@@ -257,7 +276,7 @@ def _units_in_order(plan: Plan, work: Path, config: dict, matchers: MatcherProvi
             deadline = budget.deadline()
         try:
             result = unit.reconstruct(_prepare(unit, work, fresh, plan.guarded), unit_config,
-                                      Context(unit_config, matchers, deadline), stop_after)
+                                      Context(unit_config, matchers, deadline, None if fresh else work), stop_after)
         except Exception as exc:  # one broken unit must not cost the others their rows
             if fatal_io_error(exc):
                 raise  # a full or unwritable disk: the next unit would fail the same way
@@ -289,7 +308,7 @@ def _units_on_ray(plan: Plan, work: Path, config: dict, matchers: MatcherProvide
         folder = _prepare(unit, work, fresh, plan.guarded)
         logger.info("%s: %d image(s), matching", unit.key, len(unit.names))
         try:
-            reconstruct_scene(unit.scene, folder, config, Context(config, matchers), stop_after="matches")
+            reconstruct_scene(unit.scene, folder, config, Context(config, matchers, work=None if fresh else work), stop_after="matches")
         except Exception as exc:  # the task reports the scene's failure (its stages find the same problem)
             if fatal_io_error(exc):
                 raise

@@ -92,7 +92,7 @@ def run_stage(stage: Stage, config: dict, work: Path, context: Context) -> tuple
     key = stage_key_of(stage, config, work, context)
     if stage.matcher and context.matchers is None:  # taken as the driver made it
         return "cached", done_info(out)
-    return cached_stage(out, key, lambda: module.run(conf, inputs, out), resumable=stage.resumable)
+    return cached_stage(out, key, lambda: module.run(conf, inputs, out), resumable=stage.resumable, work=context.work)
 
 
 @contextlib.contextmanager

@@ -18,6 +18,7 @@ class CameraPrior:
     height: int
     focal: float
     from_exif: bool
+    known: tuple[str, tuple[float, ...]] | None = None  # a known camera (cameras.file): COLMAP model name, parameters
 
 
 MAX_CAPTURE_SIZES = 2  # images without EXIF share cameras by size when they come in at most this many sizes

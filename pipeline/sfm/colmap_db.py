@@ -28,7 +28,14 @@ logger = logging.getLogger(__name__)
 
 
 def make_camera(model: str, prior: CameraPrior) -> pycolmap.Camera:
-    """A pycolmap camera with the prior focal length and the principal point at the image centre."""
+    """A pycolmap camera with the prior focal length and the principal point at the image centre, or the known
+    camera of the prior (its model and parameters)."""
+    if prior.known is not None:
+        name, params = prior.known
+        cam = pycolmap.Camera.create_from_model_name(1, name, prior.focal, prior.width, prior.height)
+        cam.params = list(params)
+        cam.has_prior_focal_length = True
+        return cam
     cam = pycolmap.Camera.create_from_model_name(1, model, prior.focal, prior.width, prior.height)
     cam.has_prior_focal_length = prior.from_exif
     return cam

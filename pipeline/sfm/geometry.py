@@ -107,3 +107,14 @@ def ransac_sim3(
     sim = fit_sim3(src[best], dst[best])
     final = _sim3_inliers(src, dst, sim, scale_src, scale_dst, max_error)
     return (sim, final) if final.sum() >= 3 else (None, none)
+
+
+def similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama's least-squares similarity (scale, R, t) with ``dst ~ scale * R @ src + t`` for points (N, 3)."""
+    ms, md = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - ms, dst - md
+    u, s, vt = np.linalg.svd(b.T @ a / len(src))
+    d = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(u @ vt)) or 1.0)])
+    R = u @ d @ vt
+    scale = float(np.trace(np.diag(s) @ d) / max((a ** 2).sum(axis=1).mean(), 1e-300))
+    return scale, R, md - scale * R @ ms

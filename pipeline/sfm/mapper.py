@@ -14,12 +14,15 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
-from pipeline.infra.isolation import run_isolated
+from pipeline.infra.isolation import report_progress, run_isolated
 from pipeline.infra.paths import remove_tree
-from pipeline.io.models import Models, best_model, largest_first, load_models
+from pipeline.io.models import Models, best_model, largest_first, load_models, poses_by_name
 from pipeline.sfm import principal_point
+from pipeline.sfm.geometry import similarity
+from pipeline.sfm.known_poses import posed_reconstruction
 from pipeline.sfm.merging import merge_models, with_best
 
 logger = logging.getLogger(__name__)
@@ -44,6 +47,12 @@ class _Clock:
             self.limited = True
 
 
+def _fixed_intrinsics(conf: dict) -> bool:
+    """Whether no adjustment may change a camera's intrinsics (:func:`run_with_info` adds ``fixed_intrinsics`` to the
+    section it maps with)."""
+    return bool(conf.get("fixed_intrinsics", False))
+
+
 def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _Clock | None = None
                          ) -> pycolmap.IncrementalPipelineOptions:
     opts = pycolmap.IncrementalPipelineOptions(
@@ -55,6 +64,10 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _C
         ba_refine_principal_point=conf["principal_point"]["mode"] == "always",
         extract_colors=False,
     )
+    if _fixed_intrinsics(conf):  # known cameras held fixed (cameras.known: fixed)
+        opts.ba_refine_focal_length = False
+        opts.ba_refine_principal_point = False
+        opts.ba_refine_extra_params = False
     if clock is not None:
         opts.max_runtime_seconds = clock.left()
     opts.mapper.init_min_num_inliers = int(conf["init_min_num_inliers"])
@@ -63,7 +76,7 @@ def _incremental_options(conf: dict, seed: int, relaxed: bool = False, clock: _C
     opts.mapper.num_threads = int(conf["num_threads"])
     if relaxed:
         r = conf["relaxed"]
-        opts.min_num_matches = 1  # every verified pair of the database (verification.min_inliers decided which)
+        opts.min_num_matches = int(r["min_num_matches"])  # 1: every verified pair (verification.min_inliers decided which)
         opts.mapper.abs_pose_min_num_inliers = int(r["abs_pose_min_num_inliers"])
         opts.mapper.abs_pose_min_inlier_ratio = float(r["abs_pose_min_inlier_ratio"])
         opts.mapper.abs_pose_max_error = float(r["abs_pose_max_error"])
@@ -75,7 +88,10 @@ def _ba_options(conf: dict) -> pycolmap.BundleAdjustmentOptions:
     """Options of the extra global bundle adjustments (merge, ``final_ba``): the mapper's threads and
     principal-point setting (one thread keeps reruns byte-identical)."""
     opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_principal_point = conf["principal_point"]["mode"] == "always"
+    opts.refine_principal_point = conf["principal_point"]["mode"] == "always" and not _fixed_intrinsics(conf)
+    if _fixed_intrinsics(conf):
+        opts.refine_focal_length = False
+        opts.refine_extra_params = False
     opts.ceres.solver_options.num_threads = int(conf["num_threads"])
     return opts
 
@@ -107,13 +123,22 @@ def _attempts(conf: dict, seed: int, database: Path, image_dir: Path, work: Path
     """``mapping.attempts`` incremental mappings with seeds ``seed, seed+1, ...``; the best set of models."""
     best: Models = {}
     best_score = (0, 0, 0.0)
+    with pycolmap.Database.open(str(database)) as db:
+        total = db.num_images()
     for k in range(int(conf["attempts"])):
         if k and clock.limited:
             break
         out = work / f"attempt-{k}"
         out.mkdir()
+        registered = [0]
+
+        def step(count: list[int] = registered) -> None:  # one more image registered (pycolmap's callback)
+            count[0] += 1
+            report_progress("mapping", count[0], total)
+
         models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
-                                                   _incremental_options(conf, seed + k, clock=clock)))
+                                                   _incremental_options(conf, seed + k, clock=clock),
+                                                   next_image_callback=step))
         clock.check()
         score = model_score(models, int(conf["min_model_size"]))
         if k == 0 or score > best_score:
@@ -155,6 +180,54 @@ def _relaxed_pass(conf: dict, seed: int, database: Path, image_dir: Path, work: 
     return result
 
 
+def _grow(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models | None:
+    """The database's images registered into the model ``mapping.grow_from`` made before from some of them: its
+    images keep their poses and intrinsics as the start (their points triangulated again from this database),
+    the new ones are registered by the incremental mapper continuing from it, and a bundle adjustment follows
+    (``final_ba``). None, with a warning, when fewer than 2 of its images are in the database."""
+    old = pycolmap.Reconstruction(str(conf["grow_from"]))
+    with pycolmap.Database.open(str(database)) as db:
+        names = {im.name for im in db.read_all_images()}
+    poses = {n: p for n, p in poses_by_name(old).items() if n in names}
+    if len(poses) < 2:
+        logger.warning("mapping: %s holds %d of this scene's images; mapping from scratch", conf["grow_from"], len(poses))
+        return None
+    cameras = {n: old.cameras[old.find_image_with_name(n).camera_id] for n in poses}
+    start, _ = posed_reconstruction(database, poses, cameras)
+    base, out = work / "grow-base", work / "grow"
+    base.mkdir()
+    out.mkdir()
+    triangulation = _incremental_options(conf, seed)
+    start = pycolmap.triangulate_points(start, str(database), str(image_dir), str(base), clear_points=True,
+                                        options=triangulation)
+    start.write(str(base))
+    if len(poses) == len(names):
+        logger.info("mapping: every image is in %s already: kept at its poses", conf["grow_from"])
+        return {0: start}
+    grown = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
+                                              _incremental_options(conf, seed, clock=clock), input_path=str(base)))
+    clock.check()
+    g = best_model(grown)
+    best = grown[g] if g is not None and grown[g].num_reg_images() >= start.num_reg_images() else start
+    logger.info("mapping: grew the model of %d images (%s) by %d new image(s) of %d: %d registered", len(poses),
+                conf["grow_from"], best.num_reg_images() - len(poses), len(names) - len(poses), best.num_reg_images())
+    return {0: best}
+
+
+def _in_frame_of(rec: pycolmap.Reconstruction, old: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
+    """``rec`` moved by the similarity (least squares over the camera centres of the images both hold, by name)
+    that takes it into ``old``'s frame."""
+    mine, theirs = poses_by_name(rec), poses_by_name(old)
+    names = sorted(set(mine) & set(theirs))
+    if len(names) < 3:
+        return rec
+    src = np.array([-mine[n][0].T @ mine[n][1] for n in names])
+    dst = np.array([-theirs[n][0].T @ theirs[n][1] for n in names])
+    scale, R, t = similarity(src, dst)
+    rec.transform(pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t))
+    return rec
+
+
 def run(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
         isolated: bool = True, soft: float | None = None) -> Models:
     """Map ``database`` into ``out_dir/<k>/`` (``conf``: the ``mapping`` section, ``seed``: ``run.seed``),
@@ -164,7 +237,7 @@ def run(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, t
 
 
 def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
-                  isolated: bool = True, soft: float | None = None) -> tuple[Models, dict]:
+                  isolated: bool = True, soft: float | None = None, fixed_intrinsics: bool = False) -> tuple[Models, dict]:
     """:func:`run`, plus what happened: ``{"time_limited": bool}`` (the soft limit, ``soft`` seconds or half
     of ``timeout``, was reached, so the models may lack images a longer run would register).
 
@@ -174,12 +247,13 @@ def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_di
     (merging the models they belong to); ``final_ba`` adds one more global bundle adjustment. It all
     runs in a child process, stopped (IsolatedTimeout) past ``timeout`` seconds (``isolated=False``:
     in this process, without the hard limit). COLMAP writes into a database it maps (it adds rigs and
-    frames), so the mapping reads a copy: ``database`` stays as its stage wrote it.
+    frames), so the mapping reads a copy: ``database`` stays as its stage wrote it. ``fixed_intrinsics``: no
+    adjustment changes a camera's intrinsics (known cameras, ``cameras.known: fixed``).
     """
     out_dir = Path(out_dir)
     if soft is None and timeout is not None:
         soft = timeout / 2
-    call = (conf, int(seed), Path(database), Path(image_dir), out_dir, soft)
+    call = ({**conf, "fixed_intrinsics": bool(fixed_intrinsics)}, int(seed), Path(database), Path(image_dir), out_dir, soft)
     if isolated:
         info = run_isolated(_map, call, f"mapping of {database}", timeout, disk=out_dir.parent)
     else:
@@ -197,7 +271,16 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     scratch.mkdir()
     source, database = database, Path(shutil.copy2(database, scratch / "database.db"))  # COLMAP writes into what it maps
     mapper_sizes: list[int] = []
-    if conf["method"] == "incremental":
+    grown = _grow(conf, seed, database, image_dir, scratch, clock) if conf.get("grow_from") else None
+    grew: dict = {}
+    if grown is not None:
+        models = grown
+        with pycolmap.Database.open(str(database)) as db:
+            total = db.num_images()
+        kept = len(set(poses_by_name(pycolmap.Reconstruction(str(conf["grow_from"])))) & {
+            im.name for im in models[0].images.values()})
+        grew = {"model": kept, "registered": models[0].num_reg_images(), "images": total}
+    elif conf["method"] == "incremental":
         models = _attempts(conf, seed, database, image_dir, scratch, clock)
         mapper_sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
         if len(models) > 1:
@@ -217,8 +300,10 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     if conf["final_ba"] and models:
         best = models[best_model(models)]
         pycolmap.bundle_adjustment(best, _ba_options(conf))
+    if grew:  # the mapper and the adjustments normalise the frame: put the model back in the one it had
+        models[0] = _in_frame_of(models[0], pycolmap.Reconstruction(str(conf["grow_from"])))
     pp = conf["principal_point"]
-    if pp["mode"] == "where_determined":
+    if pp["mode"] == "where_determined" and not _fixed_intrinsics(conf):
         ba_options = _ba_options(conf)
         for k in list(models):
             models[k], _ = principal_point.refine(models[k], ba_options, float(pp["max_sigma"]), int(pp["min_images"]))
@@ -233,4 +318,4 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     if clock.limited:
         logger.warning("mapping of %s reached its time limit (%.0f s, half of run.colmap_timeout_s): keeping the "
                        "%d model(s) it has", source, soft_limit, len(models))
-    return {"time_limited": clock.limited, "mapper_models": mapper_sizes}
+    return {"time_limited": clock.limited, "mapper_models": mapper_sizes, **({"grew": grew} if grew else {})}

@@ -57,13 +57,14 @@ TABLE: tuple[Stage, ...] = (
           ("orientation",), matcher=True),
     Stage("matches", "pipeline.stages.matches", ("scene", "images", "pairs", "orientation"), "matches.h5", ("matcher",),
           matcher=True, resumable=True),
-    Stage("keypoints", "pipeline.stages.keypoints", ("images", "pairs", "orientation", "matches"), "keypoints.h5",
-          ("keypoints",)),
+    Stage("keypoints", "pipeline.stages.keypoints", ("scene", "images", "pairs", "orientation", "matches"), "keypoints.h5",
+          ("keypoints", "masks")),
     Stage("verification", "pipeline.stages.verification", ("images", "pairs", "matches", "keypoints"), "verified.h5",
           ("verification", "run.seed")),
     Stage("database", "pipeline.stages.database", ("scene", "images", "pairs", "keypoints", "verification"), "database.db",
           ("cameras",)),
-    Stage("mapping", "pipeline.stages.mapping", ("scene", "verification", "database"), "mapped", ("mapping", "run.seed")),
+    Stage("mapping", "pipeline.stages.mapping", ("scene", "verification", "database"), "mapped",
+          ("mapping", "run.seed", "cameras.file", "cameras.known")),
     Stage("camera_check", "pipeline.stages.camera_check",
           ("scene", "images", "pairs", "keypoints", "verification", "mapping"), "sparse", ("cameras", "mapping", "run.seed")),
 )
@@ -96,6 +97,7 @@ class Context:
     config: Mapping = field(default_factory=dict)
     matchers: Any = None  # pipeline.matchers.provider.MatcherProvider
     deadline: Deadline | None = None
+    work: Path | None = None  # the run's work folder: outputs indexed by key there (pipeline.stages.cache.reuse)
 
     @property
     def run(self) -> Mapping:

@@ -8,6 +8,11 @@ fingerprint (size and SHA-1 of the file, or of every file of a folder): an outpu
 truncated or overwritten since is recomputed, with a warning naming it, instead of being trusted.
 Matching additionally resumes pair by pair inside its own file
 (:class:`pipeline.io.matches_h5.MatchesWriter`).
+
+Keys depend on content, not on where a scene lies, so one run's work folder indexes every output it
+completes by key (``WORK/.outputs-by-key/``): a scene of other folder and scene names with the same images
+and settings (the photos command on a folder a competition run already reconstructed) copies the output
+from there instead of computing it again, once the copy's source is checked done for that key.
 """
 
 from __future__ import annotations
@@ -15,11 +20,12 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pipeline.infra.paths import remove_tree
+from pipeline.infra.paths import is_within, remove_tree
 from pipeline.io.atomic import remove_stale_temporaries, write_text_atomic
 from pipeline.io.digest import file_sha1, stage_key
 from pipeline.io.limits import PlantedFileError, read_json, regular_file
@@ -103,7 +109,56 @@ def invalidate(output: str | Path, remove_output: bool = True) -> None:
         remove_tree(output, output.parent)
 
 
-def run_stage(output: str | Path, key: str, compute: Callable[[], object], resumable: bool = False) -> tuple[str, dict]:
+INDEX = ".outputs-by-key"  # in a run's work folder: <output name>.<key>.json -> where such an output lies
+
+
+def _index_entry(work: Path, output: Path, key: str) -> Path:
+    return work / INDEX / f"{output.name}.{key}.json"
+
+
+def remember(work: Path, output: str | Path, key: str) -> None:
+    """Index ``output`` (done for ``key``, inside the run's work folder ``work``) for other scenes of the run."""
+    output = Path(output)
+    index = Path(work) / INDEX
+    if index.is_symlink() or (index.exists() and not index.is_dir()):  # planted: never written through
+        logger.warning("%s is not a folder this project made: outputs are not indexed by key", index)
+        return
+    if is_within(output, work):
+        rel = os.path.relpath(output.resolve(), Path(work).resolve())
+        write_text_atomic(_index_entry(work, output, key), json.dumps({"output": rel}))
+
+
+def reuse(work: Path, output: str | Path, key: str) -> dict | None:
+    """Copy an output done for ``key`` elsewhere in ``work`` (see the module docstring) to ``output``, with
+    its sidecar; what its stage said of it, or None when there is none to copy."""
+    output = Path(output)
+    entry = _index_entry(work, output, key)
+    if (Path(work) / INDEX).is_symlink() or entry.is_symlink() or not entry.is_file():
+        return None
+    try:
+        rel = read_json(entry).get("output")
+        source = Path(work).joinpath(str(rel))
+    except (OSError, ValueError, AttributeError, TypeError):
+        return None
+    if (not isinstance(rel, str) or not is_within(source, work) or source.is_symlink()
+            or source.resolve() == output.resolve() or not is_done(source, key)):
+        return None
+    info = {k: v for k, v in done_info(source).items() if k not in ("key", "fingerprint")}
+    staging = output.with_name(f".{output.name}.reused")
+    remove_tree(staging, output.parent)
+    if source.is_dir():
+        shutil.copytree(source, staging, symlinks=True)
+    else:
+        shutil.copyfile(source, staging)
+    remove_tree(output, output.parent)
+    os.replace(staging, output)
+    mark_done(output, key, **info)
+    logger.info("%s: the same key as %s (same images and settings): copied from there", output, source)
+    return info
+
+
+def run_stage(output: str | Path, key: str, compute: Callable[[], object], resumable: bool = False,
+              work: Path | None = None) -> tuple[str, dict]:
     """Reuse ``output`` when it is done for ``key`` ("cached"); else ``compute()`` it and mark it done
     ("computed"). Returns the status and what the stage said of its output (:func:`note`).
 
@@ -117,9 +172,14 @@ def run_stage(output: str | Path, key: str, compute: Callable[[], object], resum
         return "cached", done_info(output)
     invalidate(output, remove_output=not resumable)  # a resumable output checks its own parts (pair by pair)
     remove_stale_temporaries(output)  # what a killed or crashed earlier attempt left beside it
+    reused = reuse(work, output, key) if work is not None else None
+    if reused is not None:
+        return "cached", reused
     compute()
     info = {k: v for k, v in done_info(output).items() if k not in ("key", "fingerprint")}
     mark_done(output, key, **info)
+    if work is not None and info.get("complete") is not False:
+        remember(work, output, key)
     return ("incomplete" if info.get("complete") is False else "computed"), info
 
 

@@ -2,10 +2,17 @@
 final models in ``sparse/<k>/``.
 
 When cameras were shared (``cameras.fallback_per_image``), the scene is mapped again with one camera per
-image, and that model is kept when it registers more images, or as many while the grouped model's mean
-reprojection error is above ``cameras.fallback_error_ratio`` times its own (cameras wrongly shared: two
-lenses of one image size without EXIF). Otherwise, and when the mapping ran out of time, or the time
-budget has too little left, or the check fails (a full disk, a COLMAP crash: the grouped model stands,
+image, and the two are judged by registered images and by what the per-image model says of the sharing
+(:func:`keep_per_image`). Where the per-image focal lengths of a shared camera's images disagree (their
+90th / 10th percentile above ``cameras.fallback_focal_spread``: two lenses of one image size without
+EXIF), per-image cameras are kept when they register more images, or as many while the grouped model's
+mean reprojection error is above ``cameras.fallback_error_ratio`` times their own. Where the focal
+lengths agree, the capture is one camera as the grouping said, and one camera constrains its intrinsics
+far better than one per image: the per-image model must then register clearly more
+(``cameras.fallback_min_gain`` of the grouped count more, and at least 2). Otherwise, and when the mapping ran out of time, or the time
+budget has too little left, or a model was grown (``mapping.grow_from``: its cameras are the ones it had), or
+the cameras are known (``cameras.file``), or
+the check fails (a full disk, a COLMAP crash: the grouped model stands,
 named in one line), ``sparse/`` holds the mapping stage's models as they are.
 """
 
@@ -13,12 +20,15 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from pathlib import Path
+
+import numpy as np
 
 from pipeline.infra.deadline import MIN_MAPPING_S
 from pipeline.infra.failures import fatal_io_error
 from pipeline.infra.paths import remove_tree
-from pipeline.io.models import Models, copy_models, load_models
+from pipeline.io.models import Models, best_model, copy_models, load_models
 from pipeline.io.pairs_file import read_pairs
 from pipeline.io.survey import read_survey
 from pipeline.sfm.cameras import camera_groups, camera_priors
@@ -37,7 +47,8 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     groups, _ = camera_groups(infos, cameras["mode"])
     deadline = inputs.context.deadline
     decision = None
-    if (cameras["fallback_per_image"] and len(set(groups.values())) < len(groups)
+    if (cameras["fallback_per_image"] and len(set(groups.values())) < len(groups) and not conf["mapping"]["grow_from"]
+            and not cameras["file"]
             and not done_info(mapped).get("time_limited") and (deadline is None or deadline.left() > MIN_MAPPING_S)):
         decision = _check(conf, inputs, infos, load_models(mapped), out)
     if decision is None or decision["kept"] != "per_image":
@@ -71,18 +82,43 @@ def _check(conf: dict, inputs: StageInputs, infos: dict, grouped: Models, out: P
         with contextlib.suppress(OSError):
             remove_tree(alt_db, work)
     min_size = int(conf["mapping"]["min_model_size"])
-    (n_grouped, all_grouped, neg_grouped) = model_score(grouped, min_size)
-    (n_alt, all_alt, neg_alt) = model_score(alt, min_size)
-    ratio = float(conf["cameras"]["fallback_error_ratio"])
-    keep = (n_alt, all_alt) > (n_grouped, all_grouped) or (
-        (n_alt, all_alt) == (n_grouped, all_grouped) and -neg_grouped > ratio * -neg_alt)
+    score_grouped, score_alt = model_score(grouped, min_size), model_score(alt, min_size)
+    (n_grouped, all_grouped, neg_grouped), (n_alt, all_alt, neg_alt) = score_grouped, score_alt
+    spread = focal_spread(alt, camera_groups(infos, conf["cameras"]["mode"])[0])
+    keep = keep_per_image(score_grouped, score_alt, spread, conf["cameras"])
     logger.info("%s: grouped cameras: %d images (%d in all models) at %.3f px; per-image cameras: %d images (%d) "
-                "at %.3f px: kept %s", key, n_grouped, all_grouped, -neg_grouped, n_alt, all_alt, -neg_alt,
-                "per-image" if keep else "grouped")
+                "at %.3f px, focal spread %.3f within a shared camera: kept %s", key, n_grouped, all_grouped,
+                -neg_grouped, n_alt, all_alt, -neg_alt, spread, "per-image" if keep else "grouped")
     if keep:
         remove_tree(out, work)
         alt_out.rename(out)
     else:
         remove_tree(alt_out, work)
     return {"grouped": [n_grouped, all_grouped, round(-neg_grouped, 4)], "per_image": [n_alt, all_alt, round(-neg_alt, 4)],
-            "kept": "per_image" if keep else "grouped"}
+            "focal_spread": round(spread, 4), "kept": "per_image" if keep else "grouped"}
+
+
+def focal_spread(models: Models, groups: dict[str, int]) -> float:
+    """How far the per-image focal lengths of one shared camera's images disagree, in the best per-image model:
+    the largest 90th / 10th percentile ratio over the groups with at least 2 registered images (1.0: agree)."""
+    k = best_model(models)
+    if k is None:
+        return 1.0
+    rec = models[k]
+    focals: dict[int, list[float]] = {}
+    for image in rec.images.values():
+        if image.has_pose and image.name in groups:
+            focals.setdefault(groups[image.name], []).append(float(rec.cameras[image.camera_id].mean_focal_length()))
+    spreads = [float(np.percentile(f, 90) / max(np.percentile(f, 10), 1e-9)) for f in focals.values() if len(f) >= 2]
+    return max(spreads, default=1.0)
+
+
+def keep_per_image(grouped: tuple[int, int, float], per_image: tuple[int, int, float], spread: float,
+                   cameras: dict) -> bool:
+    """Whether the per-image model wins (scores of :func:`pipeline.sfm.mapper.model_score`; ``cameras``: the
+    config section; see the module docstring)."""
+    (n_grouped, all_grouped, neg_grouped), (n_alt, all_alt, neg_alt) = grouped, per_image
+    if spread > float(cameras["fallback_focal_spread"]):  # the per-image focals say the sharing mixed lenses
+        return (n_alt, all_alt) > (n_grouped, all_grouped) or (
+            (n_alt, all_alt) == (n_grouped, all_grouped) and -neg_grouped > float(cameras["fallback_error_ratio"]) * -neg_alt)
+    return n_alt >= n_grouped + max(2, math.ceil(float(cameras["fallback_min_gain"]) * n_grouped))

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.io.keypoints_h5 import write_keypoints_file
+from pipeline.io.masks import mask_digests, mask_folder, mask_path, read_mask, unmasked
 from pipeline.io.matches_h5 import match_identities, read_facts, read_matches
 from pipeline.io.orientation_file import read_rotations
 from pipeline.io.pairs_file import Pair, read_pairs
@@ -66,31 +67,51 @@ def cell_size(conf: dict, matches: Path) -> float | None:
     return None if read_facts(matches).get("shares_keypoints", False) else float(conf["keypoints"]["cell_px"])
 
 
+def _masks_of(conf: dict, inputs: StageInputs) -> Path | None:
+    scene = inputs.scene()
+    return mask_folder(conf["masks"]["folder"], scene.dataset, scene.scene)
+
+
 def key_parts(conf: dict, inputs: StageInputs) -> object:
-    """What the merged keypoints depend on besides their inputs: the grid actually used."""
-    return cell_size(conf, inputs["matches"])
+    """What the merged keypoints depend on besides their inputs: the grid actually used, and the content of
+    each image's mask (``masks.folder``)."""
+    names = sorted(read_survey(inputs["images"]))
+    return cell_size(conf, inputs["matches"]), mask_digests(_masks_of(conf, inputs), names)
 
 
 def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
-    """Merge the scene's matches into ``out`` (see the module docstring)."""
-    identities = match_identities({n: i.identity for n, i in read_survey(inputs["images"]).items()},
-                                  read_rotations(inputs["orientation"]))
+    """Merge the scene's matches into ``out`` (see the module docstring), without a match that has an end on a
+    masked pixel (``masks.folder``, :mod:`pipeline.io.masks`)."""
+    survey = read_survey(inputs["images"])
+    identities = match_identities({n: i.identity for n, i in survey.items()}, read_rotations(inputs["orientation"]))
+    folder = _masks_of(conf, inputs)
+    masks = {n: read_mask(p, survey[n].width, survey[n].height) for n in sorted(survey)
+             if (p := mask_path(folder, n)) is not None}
+    if folder is not None:
+        logger.info("%s: masks for %d of %d images from %s", inputs.scene().key, len(masks), len(survey), folder)
     counts = merge_keypoints(cell_size(conf, inputs["matches"]), inputs["matches"], read_pairs(inputs["pairs"]), out,
-                             identities)
+                             identities, masks)
     note(out, **counts)
     return out
 
 
 def merge_keypoints(cell_px: float | None, matches_path: Path, pairs: list[Pair], out: Path,
-                    identities: dict[str, str] | None = None) -> dict[str, int]:
+                    identities: dict[str, str] | None = None, masks: dict[str, np.ndarray] | None = None
+                    ) -> dict[str, int]:
     """Build ``keypoints.h5`` at ``out`` from ``matches.h5``; return the number of keypoints and kept matches.
 
     ``cell_px=None`` merges only identical positions (for detector-based matchers such as SIFT,
-    whose keypoints are already shared across pairs).
+    whose keypoints are already shared across pairs). ``masks``: per image, the pixels that may be used; a
+    match with an end elsewhere is dropped (and with it any keypoint only such matches had).
     """
     per_image_xy: dict[str, list[np.ndarray]] = defaultdict(list)
     per_image_score: dict[str, list[np.ndarray]] = defaultdict(list)
     raw = read_matches(matches_path, pairs, identities)  # a pair matched from other image contents counts as absent
+    if masks:
+        for a, b in pairs:
+            m = raw[(a, b)]
+            keep = unmasked(masks.get(a), m["keypoints0"]) & unmasked(masks.get(b), m["keypoints1"])
+            raw[(a, b)] = {k: v[keep] for k, v in m.items()}
     for a, b in pairs:
         m = raw[(a, b)]
         per_image_xy[a].append(m["keypoints0"])

@@ -41,6 +41,20 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     return out
 
 
+def best_of_draws(pts0: np.ndarray, pts1: np.ndarray, threshold: float, conf: dict, seed: int
+                  ) -> tuple[np.ndarray | None, np.ndarray]:
+    """The MAGSAC fundamental matrix with the most inliers over ``conf["draws"]`` runs (seeds ``seed``,
+    ``seed + 1``, ...: each shuffles the matches into another order, :func:`estimate_fundamental`), the
+    first on ties; (None, no inliers) when no run finds one."""
+    best: tuple[np.ndarray | None, np.ndarray] = (None, np.zeros(len(pts0), dtype=bool))
+    for draw in range(int(conf["draws"])):
+        F, mask = estimate_fundamental(pts0, pts1, threshold, float(conf["confidence"]), int(conf["max_iters"]),
+                                       seed + draw)
+        if F is not None and (best[0] is None or mask.sum() > best[1].sum()):
+            best = (F, mask)
+    return best
+
+
 def verify(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed: int = 0,
            scales: dict[str, float] | None = None, stop: Callable[[], bool] | None = None) -> dict[str, int]:
     """Verify every pair's merged matches (``conf``: the ``verification`` section); write ``out``; return counts.
@@ -69,8 +83,7 @@ def verify(conf: dict, keypoints_path: Path, pairs: list[Pair], out: Path, seed:
         threshold = float(conf["threshold_px"])
         if conf["scale_threshold"] and scales:
             threshold *= 0.5 * (scales.get(a, 1.0) + scales.get(b, 1.0))
-        F, mask = estimate_fundamental(pts0, pts1, threshold, float(conf["confidence"]),
-                                       int(conf["max_iters"]), seed)
+        F, mask = best_of_draws(pts0, pts1, threshold, conf, seed)
         if F is None or mask.sum() < min_inliers:
             continue
         verified[(a, b)] = (F, matches[mask].astype(np.uint32))

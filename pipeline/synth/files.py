@@ -168,6 +168,7 @@ def make_scene(
     principal_offset: tuple[float, float] = (0.0, 0.0),
     focal_scale: float = 1.0,
     layout: str = "arc",
+    look: str | None = None,
 ) -> SynthScene:
     """Render the synthetic scene into ``out_dir`` in IMC2023 layout and return its ground truth.
 
@@ -180,7 +181,9 @@ def make_scene(
     ``principal_offset`` (dx, dy) principal point off the centre by dx * width, dy * height pixels;
     ``focal_scale`` focal length times this (above 1: narrower field of view).
     ``layout="turntable"``: a low-texture object on a dark background seen from a ring, the lamp turning
-    with the camera (:mod:`pipeline.synth.turntable`; with ``texture``, ``rotate_views`` and ``focal_scale``).
+    with the camera (:mod:`pipeline.synth.turntable`; with ``texture``, ``rotate_views`` and ``focal_scale``);
+    ``look="hard"`` renders it as real captures of small plaster objects look (a darker object, a sheen on
+    every face, cast shadows, a soft lens and JPEG: :mod:`pipeline.synth.render`).
     """
     check_options(n_images, size, texture)
     key = (seed,)
@@ -188,11 +191,15 @@ def make_scene(
         if cameras != 1 or wide_baseline or gap_deg or tuple(principal_offset) != (0.0, 0.0):
             raise ValueError("the turntable layout takes texture, rotate_views and focal_scale only")
         planes, views = design_turntable(key, n_images, size, rotate_views=rotate_views, focal_scale=focal_scale)
-        look = "turntable"
+        look = look or "turntable"
+        if look not in ("turntable", "hard"):
+            raise ValueError(f"a turntable's look is 'turntable' or 'hard', got {look!r}")
     elif layout == "arc":
         planes, views = design_scene(key, n_images, size, rotate_views=rotate_views, cameras=cameras,
                                      wide_baseline=wide_baseline, gap_deg=gap_deg, principal_offset=principal_offset,
                                      focal_scale=focal_scale)
+        if look not in (None, "daylight"):
+            raise ValueError(f"the arc layout has the daylight look only, got {look!r}")
         look = "daylight"
     else:
         raise ValueError(f"layout must be 'arc' or 'turntable', got {layout!r}")

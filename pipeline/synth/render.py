@@ -21,6 +21,14 @@ TEXTURE_STYLES: dict[str, tuple[float, int, float, int]] = {"normal": (1.0, 1, 1
 REPEAT_TEXELS = 12  # period of the repetitive pattern
 CAMERA_LIGHT = np.array([0.25, -0.55, -0.8]) / np.linalg.norm([0.25, -0.55, -0.8])  # turntable lamp, camera frame
 SHININESS = 10.0
+# The "hard" turntable look, what real captures of small plaster objects add to the plain one: a dim, darker
+# object (few keypoints above the noise), a broad sheen on every face (specular plaster: the shading of a
+# face changes with the view), a shadow cast by the lamp (self-occlusion), a slightly soft lens and JPEG.
+HARD_ALBEDO = 0.55
+HARD_SHEEN = (0.35, 3.0)  # strength and Phong exponent of the highlight every face gets
+HARD_SHADOW = 0.35  # what is left of the lamp's light in a cast shadow
+HARD_BLUR_SIGMA = 0.7
+HARD_JPEG_QUALITY = 75
 
 
 def make_texture(rng: np.random.Generator, columns: int, rows: int, style: str = "normal") -> np.ndarray:
@@ -121,14 +129,15 @@ def rasterise(
     """Per-pixel inverse depth (0 = nothing), plane index (-1 = nothing) and, with textures, float RGB.
 
     ``daylight``: a fixed sun in the world; ``turntable``: a lamp fixed to the camera (the object turns
-    under it), and glossy planes get a Phong highlight that moves with the view."""
+    under it), and glossy planes get a Phong highlight that moves with the view; ``hard``: the turntable's
+    lamp on a darker object, a broad sheen on every face and the shadows the lamp casts (``HARD_*``)."""
     width, height = size
     inv_depth = np.zeros((height, width), np.float64)
     plane_id = np.full((height, width), -1, np.int32)
     colour = np.zeros((height, width, 3), np.float32) if textures is not None else None
     K_inv = np.linalg.inv(K)
     light = np.array([0.4, -0.3, 0.87]) / np.linalg.norm([0.4, -0.3, 0.87])
-    if look == "turntable":
+    if look in ("turntable", "hard"):
         light = R.T @ CAMERA_LIGHT
     for index, plane in enumerate(planes):
         box = _plane_bbox(plane, K, R, t, size)
@@ -160,36 +169,79 @@ def rasterise(
             shade = 0.6 + 0.4 * max(0.0, float(plane.normal @ light))
             if look == "turntable":
                 shade = 0.25 + 0.75 * max(0.0, float(plane.normal @ light))
-            lit = warped[hit].astype(np.float32) * shade
+            if look == "hard":
+                direct = max(0.0, float(plane.normal @ light))
+                if direct > 0:  # where another face stands between the point and the lamp, its light is gone
+                    points = _world_points(K_inv, R, t, us[hit], vs[hit], inv_z[hit])
+                    direct = direct * np.where(_shadowed(planes, index, points, light), HARD_SHADOW, 1.0)
+                shade = HARD_ALBEDO * (0.2 + 0.8 * np.asarray(direct, np.float32))
+            lit = warped[hit].astype(np.float32) * np.reshape(shade, (-1, 1))
             if look == "turntable" and plane.specular > 0:
                 lit += 255.0 * plane.specular * _highlight(K_inv, R, n_c, us[hit], vs[hit], inv_z[hit])[:, None]
+            if look == "hard":
+                strength, exponent = HARD_SHEEN
+                lit += 255.0 * max(strength, plane.specular) * _highlight(K_inv, R, n_c, us[hit], vs[hit], inv_z[hit],
+                                                                          exponent)[:, None]
             colour[y0:y1, x0:x1][hit] = lit
     return inv_depth, plane_id, colour
 
 
 def _highlight(K_inv: np.ndarray, R: np.ndarray, n_c: np.ndarray, us: np.ndarray, vs: np.ndarray,
-               inv_z: np.ndarray) -> np.ndarray:
-    """Phong highlight max(0, r . v)^SHININESS at the given pixels of a plane with camera-frame normal ``n_c``
+               inv_z: np.ndarray, shininess: float = SHININESS) -> np.ndarray:
+    """Phong highlight max(0, r . v)^shininess at the given pixels of a plane with camera-frame normal ``n_c``
     (lamp ``CAMERA_LIGHT`` in the camera frame, v towards the camera)."""
     rays = (K_inv @ np.stack([us, vs, np.ones_like(us)])).T / inv_z[:, None]
     view = -rays / np.linalg.norm(rays, axis=1, keepdims=True)
     reflected = 2.0 * float(n_c @ CAMERA_LIGHT) * n_c - CAMERA_LIGHT
-    return np.clip(view @ reflected, 0.0, 1.0) ** SHININESS
+    return np.clip(view @ reflected, 0.0, 1.0) ** shininess
+
+
+def _world_points(K_inv: np.ndarray, R: np.ndarray, t: np.ndarray, us: np.ndarray, vs: np.ndarray,
+                  inv_z: np.ndarray) -> np.ndarray:
+    """World coordinates (N, 3) of the surface points seen at the given pixels."""
+    cam = (K_inv @ np.stack([us, vs, np.ones_like(us)])).T / inv_z[:, None]
+    return (cam - t) @ R  # R^T (x - t), row-wise
+
+
+def _shadowed(planes: list[Plane], index: int, points: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """Whether each point of plane ``index`` has another plane between it and a lamp in the direction ``light``."""
+    blocked = np.zeros(len(points), bool)
+    for other, plane in enumerate(planes):
+        if other == index:
+            continue
+        facing = float(plane.normal @ light)
+        if abs(facing) < 1e-9:
+            continue
+        dist = ((plane.origin - points) @ plane.normal) / facing
+        ahead = dist > 1e-4
+        if not ahead.any():
+            continue
+        hit = points[ahead] + dist[ahead, None] * light - plane.origin
+        a, b = hit @ plane.u, hit @ plane.v
+        inside = (a >= 0) & (a <= plane.extent[0]) & (b >= 0) & (b <= plane.extent[1])
+        blocked[np.flatnonzero(ahead)[inside]] = True
+    return blocked
 
 
 def photograph(colour: np.ndarray, plane_id: np.ndarray, rng: np.random.Generator, look: str = "daylight") -> np.ndarray:
     """The background where nothing was hit (sky for ``daylight``, a dark cloth for ``turntable``), then a
     small brightness change and sensor noise; uint8 RGB."""
     height = colour.shape[0]
-    if look == "turntable":
+    if look in ("turntable", "hard"):
         background = np.full((height, 3), 12.0, np.float32)
     else:
         background = np.linspace(np.array([150, 180, 225]), np.array([205, 220, 240]), height, dtype=np.float32)
     colour = np.where((plane_id < 0)[..., None], background[:, None, :], colour)
     gain = rng.uniform(0.9, 1.1)
     bias = rng.uniform(-8, 8)
+    if look == "hard":  # a slightly soft lens before the sensor
+        colour = cv2.GaussianBlur(colour, (0, 0), HARD_BLUR_SIGMA)
     noisy = colour * gain + bias + rng.normal(0.0, 1.2, colour.shape).astype(np.float32)
-    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    image = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    if look == "hard":  # and the camera's JPEG (the file itself stays a PNG of these pixels)
+        ok, data = cv2.imencode(".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, HARD_JPEG_QUALITY])
+        image = np.ascontiguousarray(cv2.imdecode(data, cv2.IMREAD_COLOR)[..., ::-1])
+    return image
 
 
 def render_view(
