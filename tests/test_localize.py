@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
+from pipeline.sfm.geometry import similarity
 from pipeline.synth import make_scene
 
 pytestmark = pytest.mark.slow  # end-to-end: runs in CI, not in the fast loop
@@ -26,17 +27,6 @@ def _digest(folder: Path) -> str:
         if p.is_file():
             h.update(p.name.encode() + p.read_bytes())
     return h.hexdigest()
-
-
-def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Umeyama: scale, rotation and translation taking points ``src`` onto ``dst`` (least squares)."""
-    ms, md = src.mean(axis=0), dst.mean(axis=0)
-    a, b = src - ms, dst - md
-    u, s, vt = np.linalg.svd(b.T @ a / len(src))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    R = u @ d @ vt
-    scale = float(np.trace(np.diag(s) @ d) / (a ** 2).sum(axis=1).mean())
-    return scale, R, md - scale * R @ ms
 
 
 def test_queries_are_localized_within_a_degree_and_the_model_is_unchanged(tmp_path: Path) -> None:
@@ -69,7 +59,7 @@ def test_queries_are_localized_within_a_degree_and_the_model_is_unchanged(tmp_pa
     poses = poses_by_name(pycolmap.Reconstruction(str(model / "sparse" / "0")))
     names = sorted(poses)
     centre = {n: -poses[n][0].T @ poses[n][1] for n in names}
-    scale, R, t = _similarity(np.array([centre[n] for n in names]), np.array([scene.centre(n) for n in names]))
+    scale, R, t = similarity(np.array([centre[n] for n in names]), np.array([scene.centre(n) for n in names]))
     extent = np.ptp(np.array([scene.centre(n) for n in scene.names]), axis=0).max()
     for q in QUERIES:
         Rq = np.array([float(v) for v in rows[q]["rotation_matrix"].split(";")]).reshape(3, 3)

@@ -29,6 +29,7 @@ from pipeline.io.atomic import write_csv_atomic
 from pipeline.io.images import IMAGE_EXTENSIONS, list_images, read_exif, read_image
 from pipeline.io.limits import read_json
 from pipeline.io.scene_file import read_scene_file
+from pipeline.matchers.pair_matching import ImageCache, match_pair
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.pairing.retrieval import nearest_images
 from pipeline.sfm.localize import Localized, absolute_pose, correspondences, observed_points
@@ -106,17 +107,19 @@ def localize(rec: pycolmap.Reconstruction, image_dir: Path, queries: list[Path],
     ranked = nearest_images([image_dir / n for n in registered], queries, config["pairs"]["retrieval"],
                             min(neighbours, len(registered)))
     matcher = MatcherProvider(config).get()
+    cache = ImageCache(image_dir, matcher, 4 * max(1, neighbours))  # model images (their features) read once
     observed = {}
     results = {}
     for query, order in zip(progress(queries, desc="localize", unit="image"), ranked):
         image = read_image(query)
         height, width = image.shape[:2]
+        key = f"query {query}"  # never a model image's name (those are file names)
         q_all, id_all = [], []
         for index in order:
             name = registered[index]
             if name not in observed:
                 observed[name] = observed_points(rec, name)
-            m = matcher.match(image, read_image(image_dir / name))
+            m = match_pair(matcher, cache, key, name, loads=(lambda image=image: image, None))
             q, ids = correspondences(np.asarray(m["keypoints0"], np.float64), np.asarray(m["keypoints1"], np.float64),
                                      *observed[name])
             q_all.append(q)
@@ -130,6 +133,7 @@ def localize(rec: pycolmap.Reconstruction, image_dir: Path, queries: list[Path],
         camera, refine = _camera(rec, query, width, height, float(config["cameras"]["focal_prior"]))
         results[query] = absolute_pose(q, xyz, camera, refine, MAX_ERROR_PX, int(config["mapping"]["abs_pose_min_num_inliers"]),
                                        int(config["run"]["seed"]))
+        cache.items.pop(key, None)  # the query is matched with its neighbours only
         r = results[query]
         logger.info("%s: %s (%d inliers of %d 2D-3D correspondences)", query.name,
                     "localized" if r.R is not None else "NOT localized", r.inliers, r.correspondences)

@@ -47,13 +47,9 @@ def nearest_images(database: list[Path], queries: list[Path], conf: dict, k: int
     learned on the database images; ``conf``: ``pairs.retrieval``), most similar first."""
     size, count = int(conf["max_size"]), int(conf["max_keypoints"])
     local = local_descriptors_at(database, size, count)
-    rng = np.random.default_rng(SEED)
-    per_image = max(1, KMEANS_SAMPLES // max(1, len(database)))
-    sample = np.concatenate([d[np.sort(rng.choice(len(d), per_image, replace=False))] if len(d) > per_image else d
-                             for d in local])
-    if len(sample) == 0:
+    centres = vocabulary(local, int(conf["vocabulary_size"]))
+    if centres is None:
         return [list(range(min(k, len(database)))) for _ in queries]
-    centres = kmeans(sample, min(int(conf["vocabulary_size"]), len(sample)), KMEANS_ITERS, SEED)
     db = np.stack([vlad(d, centres) for d in local])
     query = np.stack([vlad(d, centres) for d in local_descriptors_at(queries, size, count)])
     sim = query @ db.T
@@ -110,6 +106,18 @@ def vlad(descriptors: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return (flat / (np.linalg.norm(flat) + 1e-12)).astype(np.float32)
 
 
+def vocabulary(local: list[np.ndarray], size: int) -> np.ndarray | None:
+    """The VLAD vocabulary (k-means centres, at most ``size``) of a seeded sample of ``KMEANS_SAMPLES`` descriptors
+    taken evenly over the images; None when there is no descriptor at all."""
+    per_image = max(1, KMEANS_SAMPLES // max(1, len(local)))
+    rng = np.random.default_rng(SEED)
+    sample = np.concatenate(
+        [d[np.sort(rng.choice(len(d), per_image, replace=False))] if len(d) > per_image else d for d in local]
+    )
+    k = min(int(size), len(sample))
+    return kmeans(sample, k, KMEANS_ITERS, SEED) if k >= 1 else None
+
+
 def global_descriptors(image_dir: Path, names: list[str], conf: dict) -> np.ndarray:
     """VLAD descriptor (N, k * 128) of every image, vocabulary learned on these images (``conf``: ``pairs.retrieval``)."""
     local = local_descriptors(Path(image_dir), names, int(conf["max_size"]), int(conf["max_keypoints"]))
@@ -117,15 +125,9 @@ def global_descriptors(image_dir: Path, names: list[str], conf: dict) -> np.ndar
         if len(desc) == 0:
             logger.warning("%s: no SIFT features for retrieval; its descriptor is zero (similarity 0 to every image)",
                            Path(image_dir) / name)
-    per_image = max(1, KMEANS_SAMPLES // max(1, len(names)))
-    rng = np.random.default_rng(SEED)
-    sample = np.concatenate(
-        [d[np.sort(rng.choice(len(d), per_image, replace=False))] if len(d) > per_image else d for d in local]
-    )
-    k = min(int(conf["vocabulary_size"]), len(sample))
-    if k < 1:
+    centres = vocabulary(local, int(conf["vocabulary_size"]))
+    if centres is None:
         raise ValueError(f"{image_dir}: no SIFT features in any of the {len(names)} images; cannot build a vocabulary")
-    centres = kmeans(sample, k, KMEANS_ITERS, SEED)
     return query_expansion(np.stack([vlad(d, centres) for d in local]), int(conf["query_expansion"]))
 
 

@@ -180,11 +180,14 @@ def _relaxed_pass(conf: dict, seed: int, database: Path, image_dir: Path, work: 
     return result
 
 
-def _grow(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, clock: _Clock) -> Models | None:
+def _grow(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, clock: _Clock
+          ) -> tuple[pycolmap.Reconstruction, pycolmap.Reconstruction, dict] | None:
     """The database's images registered into the model ``mapping.grow_from`` made before from some of them: its
     images keep their poses and intrinsics as the start (their points triangulated again from this database),
     the new ones are registered by the incremental mapper continuing from it, and a bundle adjustment follows
-    (``final_ba``). None, with a warning, when fewer than 2 of its images are in the database."""
+    (``final_ba``). Returns the grown model, the old one (whose frame it goes back to) and the counts (the old
+    model's images, those registered now, the database's); None, with a warning, when fewer than 2 of its images
+    are in the database."""
     old = pycolmap.Reconstruction(str(conf["grow_from"]))
     with pycolmap.Database.open(str(database)) as db:
         names = {im.name for im in db.read_all_images()}
@@ -203,7 +206,7 @@ def _grow(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, cl
     start.write(str(base))
     if len(poses) == len(names):
         logger.info("mapping: every image is in %s already: kept at its poses", conf["grow_from"])
-        return {0: start}
+        return start, old, {"model": len(poses), "registered": start.num_reg_images(), "images": len(names)}
     grown = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(out),
                                               _incremental_options(conf, seed, clock=clock), input_path=str(base)))
     clock.check()
@@ -211,7 +214,7 @@ def _grow(conf: dict, seed: int, database: Path, image_dir: Path, work: Path, cl
     best = grown[g] if g is not None and grown[g].num_reg_images() >= start.num_reg_images() else start
     logger.info("mapping: grew the model of %d images (%s) by %d new image(s) of %d: %d registered", len(poses),
                 conf["grow_from"], best.num_reg_images() - len(poses), len(names) - len(poses), best.num_reg_images())
-    return {0: best}
+    return best, old, {"model": len(poses), "registered": best.num_reg_images(), "images": len(names)}
 
 
 def _in_frame_of(rec: pycolmap.Reconstruction, old: pycolmap.Reconstruction) -> pycolmap.Reconstruction:
@@ -274,12 +277,8 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     grown = _grow(conf, seed, database, image_dir, scratch, clock) if conf.get("grow_from") else None
     grew: dict = {}
     if grown is not None:
-        models = grown
-        with pycolmap.Database.open(str(database)) as db:
-            total = db.num_images()
-        kept = len(set(poses_by_name(pycolmap.Reconstruction(str(conf["grow_from"])))) & {
-            im.name for im in models[0].images.values()})
-        grew = {"model": kept, "registered": models[0].num_reg_images(), "images": total}
+        start, old, grew = grown
+        models = {0: start}
     elif conf["method"] == "incremental":
         models = _attempts(conf, seed, database, image_dir, scratch, clock)
         mapper_sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
@@ -301,7 +300,7 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
         best = models[best_model(models)]
         pycolmap.bundle_adjustment(best, _ba_options(conf))
     if grew:  # the mapper and the adjustments normalise the frame: put the model back in the one it had
-        models[0] = _in_frame_of(models[0], pycolmap.Reconstruction(str(conf["grow_from"])))
+        models[0] = _in_frame_of(models[0], old)
     pp = conf["principal_point"]
     if pp["mode"] == "where_determined" and not _fixed_intrinsics(conf):
         ba_options = _ba_options(conf)

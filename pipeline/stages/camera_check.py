@@ -50,7 +50,7 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     if (cameras["fallback_per_image"] and len(set(groups.values())) < len(groups) and not conf["mapping"]["grow_from"]
             and not cameras["file"]
             and not done_info(mapped).get("time_limited") and (deadline is None or deadline.left() > MIN_MAPPING_S)):
-        decision = _check(conf, inputs, infos, load_models(mapped), out)
+        decision = _check(conf, inputs, infos, groups, load_models(mapped), out)
     if decision is None or decision["kept"] != "per_image":
         copy_models(mapped, out)
     models = load_models(out)
@@ -58,7 +58,7 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     return out
 
 
-def _check(conf: dict, inputs: StageInputs, infos: dict, grouped: Models, out: Path) -> dict:
+def _check(conf: dict, inputs: StageInputs, infos: dict, groups: dict[str, int], grouped: Models, out: Path) -> dict:
     """Map again with per-image cameras; the decision (and, when per-image wins, its models are in ``out``)."""
     key = inputs.scene().key
     work = out.parent
@@ -84,7 +84,7 @@ def _check(conf: dict, inputs: StageInputs, infos: dict, grouped: Models, out: P
     min_size = int(conf["mapping"]["min_model_size"])
     score_grouped, score_alt = model_score(grouped, min_size), model_score(alt, min_size)
     (n_grouped, all_grouped, neg_grouped), (n_alt, all_alt, neg_alt) = score_grouped, score_alt
-    spread = focal_spread(alt, camera_groups(infos, conf["cameras"]["mode"])[0])
+    spread = focal_spread(alt, groups)
     keep = keep_per_image(score_grouped, score_alt, spread, conf["cameras"])
     logger.info("%s: grouped cameras: %d images (%d in all models) at %.3f px; per-image cameras: %d images (%d) "
                 "at %.3f px, focal spread %.3f within a shared camera: kept %s", key, n_grouped, all_grouped,
