@@ -152,6 +152,12 @@ cameras:
   # x its own. Where they agree (one camera, as grouped), keep it only when it registers fallback_min_gain
   # x the grouped count more images, and at least 2 more: one shared camera constrains the intrinsics better.
   fallback_per_image: true  # [bool]
+  # ...when the grouped model gives a reason to doubt the grouping (doubt: its best model leaves images out, or
+  # its images' own focal lengths, each refitted alone against the model's points, spread above
+  # doubt_focal_spread within a shared camera: 1.000-1.022 on correctly shared scenes, 1.14-1.26 on two lenses
+  # shared as one, bench/README.md), or always (the per-image mapping on every scene).
+  fallback_when: doubt  # [one of doubt | always]
+  doubt_focal_spread: 1.05  # [number 1..]
   fallback_error_ratio: 1.5  # [number 1..]
   fallback_focal_spread: 1.15  # [number 1..]
   fallback_min_gain: 0.25   # [number 0..]
@@ -190,6 +196,10 @@ mapping:
     abs_pose_max_error: 16.0  # [number 0.1..]
     max_reg_trials: 6  # [int 1..1000]
   final_ba: true            # [bool] then one more global bundle adjustment of the best model
+  partition:                # scenes of more than `above` images are mapped in overlapping parts of about max_images
+    above: 500              # [int 0..count] (0: never) each part alone (run.executor: ray: as Ray tasks), then joined:
+    max_images: 150         # [int 10..count] aligned through their shared images, re-triangulated, one global BA
+    overlap: 30             # [int 3..count] images each part takes in from its neighbours (bench/README.md, "Scale")
   principal_point:          # principal points: centre (COLMAP's default: every one stays at the image centre) |
     mode: where_determined  # [one of centre | where_determined | always] where_determined (last, per model, each shared camera's is refined where the model
                             # determines it, pipeline/principal_point.py; the others keep the centre) | always (the

@@ -187,14 +187,16 @@ RUN_MD = """\
 Every scene (IMC2025: dataset), every stage (cached stages are reused). The budget gives each its
 share of the time left; one that would overrun it gets lower resolution / fewer keypoints and pairs,
 and when nearly out of time the cheapest config (low-resolution SIFT); at the end of its share its
-matching, verification and mapping stop with what they have. Decisions are logged and tabulated; the
-scores are printed when the data has labels."""
+matching, verification and mapping stop with what they have. Decisions are logged and tabulated, each
+unit's predicted time next to what it took; the scores are printed when the data has labels."""
 
 RUN = '''\
 seconds_left = BUDGET_SECONDS - (time.monotonic() - NOTEBOOK_START)
-budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units})
+budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units}, device="cuda" if gpus else "cpu")
 summary = run(DATA, OUT, config, WORK, budget=budget)
 display(Markdown(summary.report()))
+# each unit's predicted time (from its image count, image sizes and the measured rates) next to what it took
+display(Markdown(budget.table()))
 print(f"{summary.total_time:.0f}s; notebook at {time.monotonic() - NOTEBOOK_START:.0f}s of {BUDGET_SECONDS:.0f}s")
 '''
 

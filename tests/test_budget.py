@@ -8,7 +8,8 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.layout import Row, SceneInput
-from pipeline.run.budget import LEVELS, TimeBudget, degrade, scene_work
+from pipeline.run.budget import LEVELS, UNMEASURED_MARGIN, TimeBudget, degrade
+from pipeline.run.cost import predict_scene
 
 
 def scene(name: str, n: int) -> SceneInput:
@@ -28,25 +29,34 @@ def config() -> dict:
     return load_config("configs/kaggle.yaml", PINNED)
 
 
-def test_scene_work_counts_exhaustive_or_retrieval_pairs_plus_images() -> None:
-    assert scene_work(10, {"strategies": ["exhaustive"]}) == 45 + 10
-    assert scene_work(10, {"strategies": ["retrieval"], "exhaustive_below": 20, "retrieval": {"top_k": 5}}) == 45 + 10
-    assert scene_work(100, {"strategies": ["retrieval"], "exhaustive_below": 20, "retrieval": {"top_k": 5}}) == 500 + 100
+def test_the_prediction_grows_with_images_pairs_and_pixels(config: dict) -> None:
+    retrieval = load_config("configs/kaggle.yaml", [*PINNED, "pairs.strategies=[retrieval]", "matcher.name=sift"])
+    small, large = predict_scene(10, 0.3, config), predict_scene(10, 3.0, config)
+    assert small.pairs == 45 and large.total > small.total  # exhaustive below 20 images; bigger images cost more
+    assert predict_scene(100, 0.3, retrieval).pairs < 100 * 10  # top_k 10 per image, pairs shared by both sides
+    # incremental mapping grows faster than the images; in parts (above partition.above) the parts grow linearly
+    whole = load_config("configs/kaggle.yaml", [*PINNED, "pairs.strategies=[retrieval]", "mapping.partition.above=0"])
+    m400, m800 = predict_scene(400, 0.3, whole).mapping, predict_scene(800, 0.3, whole).mapping
+    assert m800 / m400 > 2.4
+    parted = load_config("configs/kaggle.yaml", [*PINNED, "pairs.strategies=[retrieval]", "mapping.partition.above=300"])
+    p400, p800 = predict_scene(400, 0.3, parted).mapping, predict_scene(800, 0.3, parted).mapping
+    assert 2.0 < p800 / p400 < m800 / m400 and p800 < m800
 
 
 def test_full_config_without_measurement_and_when_time_is_plentiful(config: dict) -> None:
     budget = TimeBudget(3600, {"d/a": 10, "d/b": 10})
     assert budget.plan(scene("a", 10), config, 0.0) == config  # nothing measured yet: full config
     # a took 55 s for 55 units: 1 s/unit; b (55 units) has the whole remaining hour
-    assert budget.plan(scene("b", 10), config, 55.0) == config
-    assert budget.rate == pytest.approx(1.0)
+    work = budget.work("d/a", config)
+    assert budget.plan(scene("b", 10), config, work) == config  # a took what was predicted
+    assert budget.correction == pytest.approx(1.0)
     assert [d.level for d in budget.decisions] == ["full", "full"]
 
 
 def test_scene_that_would_overrun_its_share_is_degraded_and_changes_are_logged(config: dict, caplog) -> None:
-    budget = TimeBudget(1000, {"d/a": 10, "d/b": 10, "d/c": 10})
+    budget = TimeBudget(1000, {"d/a": 10, "d/b": 10, "d/c": 10}, correction=1e-6)
     budget.plan(scene("a", 10), config, 0.0)
-    # a: 55 units in 500 s -> ~9.1 s/unit; b's share is 500 * 55 / 110 = 250 s, full estimate 500 s,
+    # a took 500 s; b (the same prediction) has a share of 500 * 1 / 2 = 250 s, full estimate 500 s,
     # "reduced" (0.5625) 281 s is too much, "low" (0.25) 125 s fits.
     with caplog.at_level("WARNING", logger="pipeline.run.budget"):
         b = budget.plan(scene("b", 10), config, 500.0)
@@ -63,14 +73,17 @@ def test_scene_that_would_overrun_its_share_is_degraded_and_changes_are_logged(c
 
 
 def test_measurement_is_normalised_by_the_level_cost(config: dict) -> None:
-    budget = TimeBudget(10_000, {"d/a": 10, "d/b": 10, "d/c": 10}, seconds_per_unit=100.0)
-    budget.plan(scene("a", 10), config, 0.0)  # prior 5500 s > share 3333 s -> degraded
+    budget = TimeBudget(10_000, {"d/a": 10, "d/b": 10, "d/c": 10})
+    work = budget.work("d/a", config)
+    budget = TimeBudget(10_000, {"d/a": 10, "d/b": 10, "d/c": 10}, correction=2 * UNMEASURED_MARGIN * 3334 / work)
+    budget.plan(scene("a", 10), config, 0.0)  # prior estimate over twice the share of 3333 s -> degraded
     level = budget.decisions[0].level
     cost = next(lv.cost for lv in LEVELS if lv.name == level)
     assert level != "full"
-    budget.plan(scene("b", 10), config, 55.0 * cost)  # it took exactly 1 s per full-config unit
-    assert budget.rate == pytest.approx(1.0)
+    budget.plan(scene("b", 10), config, work * cost)  # it took exactly what was predicted at its level
+    assert budget.correction == pytest.approx(1.0)
     assert budget.decisions[-1].level == "full"
+    assert budget.decisions[0].took == pytest.approx(work * cost) and budget.decisions[0].predicted > work
 
 
 def test_nearly_out_of_time_gives_the_cheapest_config(config: dict) -> None:
@@ -112,8 +125,9 @@ def test_decisions_are_deterministic_and_tabulated(config: dict) -> None:
 
 def test_time_recorded_before_the_run_counts_for_the_measured_rate(config: dict) -> None:
     budget = TimeBudget(1000, {"d/a": 10, "d/b": 10})
-    budget.record("d/a", 50.0)  # matched in an earlier stage-by-stage run
-    assert budget.rate is None  # not measured in this run yet
+    work = budget.work("d/a", config)
+    budget.record("d/a", work - 5.0)  # matched in an earlier stage-by-stage run
+    assert not budget.measured and budget.correction == 1.0  # not measured in this run yet: the prior
     budget.plan(scene("a", 10), config, 0.0)
     budget.plan(scene("b", 10), config, 5.0)  # cached stages: only 5 s in this run
-    assert budget.rate == pytest.approx(55.0 / 55.0)
+    assert budget.correction == pytest.approx(1.0)

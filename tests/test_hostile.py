@@ -268,7 +268,7 @@ def test_a_full_disk_in_the_camera_check_keeps_the_grouped_model(tmp_path: Path,
     import pipeline.sfm.colmap_db
 
     monkeypatch.setattr(pipeline.sfm.colmap_db, "run_isolated", full_on_the_second_database)
-    summary = run(root, tmp_path / "s.csv", load_config(None, FAST), tmp_path / "w")
+    summary = run(root, tmp_path / "s.csv", load_config(None, [*FAST, "cameras.fallback_when=always"]), tmp_path / "w")
     (unit,) = summary.units
     assert any("database-per-image" in c for c in calls)
     assert unit.error is None and unit.registered == 8 and len(registered_rows(tmp_path / "s.csv")) == 8

@@ -360,7 +360,7 @@ def test_a_full_disk_in_the_camera_fallback_keeps_the_grouped_model_and_leaves_n
     try:
         root = tmp_path / "data"
         make_scene(root, n_images=8, seed=0, size=(320, 240))
-        proc = cli(*fast_args(root, tmp_path / "s.csv", disk / "w"), timeout=600)
+        proc = cli(*fast_args(root, tmp_path / "s.csv", disk / "w", "--set", "cameras.fallback_when=always"), timeout=600)
         # The grouped model was built before the disk filled up: it stands, named ENOSPC in one line (a write after
         # it that finds the disk full still stops the run with exit 1, its rows already written).
         assert proc.returncode in (0, 1), proc.stderr[-3000:]

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from pipeline.config import MATCHERS, load_config
+from pipeline.infra import hardware
 from pipeline.infra.failures import (
     EXIT_DEGRADED,
     EXIT_IO,
@@ -104,7 +105,8 @@ def cli(argv: list[str]) -> int:
             budget = None
             if total is not None:
                 plan = plan_run(data, args.work, args.split, args.scenes)
-                budget = TimeBudget(total - (time.monotonic() - started), {u.key: len(u.names) for u in plan.units})
+                budget = TimeBudget(total - (time.monotonic() - started), {u.key: len(u.names) for u in plan.units},
+                                    device="cuda" if hardware.cuda_count() else "cpu")
             summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
                           fresh=args.fresh, budget=budget, model_out=args.model_out, model_overwrite=args.model_overwrite,
                           dense_out=args.dense_out)

@@ -64,9 +64,11 @@ def cli(argv: list[str]) -> int:
     hard = parser.add_argument_group("harder scenes")
     hard.add_argument("--texture", choices=sorted(TEXTURE_STYLES), default="normal",
                       help="surface texture (low: nearly textureless)")
-    hard.add_argument("--layout", choices=["arc", "turntable"], default="arc",
+    hard.add_argument("--layout", choices=["arc", "turntable", "street"], default="arc",
                       help="turntable: a low-texture object on a dark background seen from a ring, the lamp turning "
-                           "with the camera (with --texture, --rotate-views and --focal-scale; not with --imc2025)")
+                           "with the camera (with --texture, --rotate-views and --focal-scale; not with --imc2025); "
+                           "street: a camera walking past a long row of buildings, each view overlapping only its "
+                           "neighbours (scale tests; no other option)")
     hard.add_argument("--look", choices=["turntable", "hard"], default=None,
                       help="with --layout turntable: hard renders it as real captures of small plaster objects look "
                            "(darker, a sheen on every face, cast shadows, a soft lens, JPEG)")

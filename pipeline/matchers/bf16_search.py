@@ -18,6 +18,8 @@ from __future__ import annotations
 import torch
 
 CHUNK = 128  # columns per chunk of the chunk-max reduction (rows need >= 2 chunks: N1 > CHUNK)
+SHAPE_STEP = 256  # both sides of a bf16 product are padded with zero rows to a multiple of this: a few product
+# shapes for any keypoint counts (oneDNN keeps state per product shape: one per pair grew memory by ~1 MB a pair)
 _BLOCK_ROWS = 1024  # query rows per bf16 product block (1024 x 8k bf16: 16 MB; few blocks: few thread syncs)
 _INT16_MIN, _INT16_MAX = -32768, 32767
 SLACK = 1e-6  # absorbs float32 rounding of the distances and ratios, and of the bounds themselves
@@ -101,7 +103,7 @@ def candidates(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs (query row, database row) whose exact similarity may matter, from a bf16 search.
 
-    ``q`` (bf16, Nq x D) is matched against ``db`` (bf16, padded to a multiple of ``CHUNK`` rows,
+    ``q`` (bf16, Nq x D) is matched against ``db`` (bf16, padded to a multiple of ``SHAPE_STEP`` rows,
     the first ``n_db`` real); ``err`` (float64, Nq): :func:`error_bounds` of the queries.
     Exact value S and the float32 value f that the bf16 entry rounds from satisfy |S - f| <= err.
     Either:
@@ -117,12 +119,14 @@ def candidates(
     """
     nq, n_pad = len(q), len(db)
     n_chunks = n_pad // CHUNK
-    buf = torch.empty(min(_BLOCK_ROWS, nq), n_pad, dtype=torch.bfloat16)
+    q = pad_rows(q, SHAPE_STEP)  # the padded rows' products are computed and never read
+    buf = torch.empty(min(_BLOCK_ROWS, len(q)), n_pad, dtype=torch.bfloat16)
     out_q, out_d = [], []
     for s in range(0, nq, _BLOCK_ROWS):
         e = min(s + _BLOCK_ROWS, nq)
+        block = min(s + _BLOCK_ROWS, len(q)) - s
+        torch.mm(q[s : s + block], db.T, out=buf[:block])
         prod = buf[: e - s]
-        torch.mm(q[s:e], db.T, out=prod)
         keys = prod.view(torch.int16)
         if signed:
             to_keys_(keys)
@@ -162,10 +166,10 @@ class Bf16Search:
     def rows(self, ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
         """(qi, dj): every column whose exact similarity may be among row qi's two largest; rows the
         ratio test must reject get none. Sorted by qi, then dj."""
-        return candidates(self.xb, pad_rows(self.yb, CHUNK), self.n1, self.signed, self.err_x, ratio=ratio)
+        return candidates(self.xb, pad_rows(self.yb, SHAPE_STEP), self.n1, self.signed, self.err_x, ratio=ratio)
 
     def columns(self, cols: torch.Tensor, thresholds: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(ci, ri): every row whose exact similarity to column ``cols[ci]`` may reach ``thresholds[ci]``.
         Sorted by ci, then ri."""
-        return candidates(self.yb[cols], pad_rows(self.xb, CHUNK), self.n0, self.signed, self.err_y[cols],
+        return candidates(self.yb[cols], pad_rows(self.xb, SHAPE_STEP), self.n0, self.signed, self.err_y[cols],
                           thresholds=thresholds)

@@ -1,7 +1,11 @@
 """IMC 2024: camera-centre mAA after an exhaustive similarity registration to the GT.
 
 Reimplements ``register_by_Horn`` (with ``inl_cf=0, strict_cf=-1``: every triplet is
-tried) and ``mAA_on_cameras`` of the official metric, vectorised over triplets. For each
+tried) and ``mAA_on_cameras`` of the official metric, vectorised over triplets. The official metric tries all
+n(n-1)(n-2)/6 triplets (10.6 million at 400 cameras: minutes, and gigabytes to list them); above ``MAX_TRIPLETS``
+(about 107 cameras) a seeded random sample of that many distinct triplets is tried, in the same order, and the
+score is an approximation (every model is still refitted on its inliers, so on a good reconstruction the best
+model is found among far fewer hypotheses). For each
 threshold the best model is the one with the most inliers, ties broken by the smaller
 sum of squared errors over all cameras, then by the earlier candidate (the order the
 original loops visit them in), which is exactly what the original's sequential update keeps.
@@ -31,6 +35,23 @@ SCENE_THRESHOLDS: dict[str, tuple[float, ...]] = {
 DEFAULT_THRESHOLDS = (0.025, 0.05, 0.1, 0.2, 0.5, 1.0)
 _EPS = np.finfo(float).eps * 4.0
 _WORK_ITEMS = 2_000_000  # triplets x cameras x thresholds evaluated per chunk
+MAX_TRIPLETS = 200_000  # every triplet up to this many (107 cameras), a seeded sample of this many above
+SAMPLE_SEED = 0
+
+
+def triplets_to_try(n: int, limit: int = MAX_TRIPLETS) -> np.ndarray:
+    """The camera triplets (i < j < k) the registration tries, in lexicographic order: all of them up to ``limit``,
+    else ``limit`` distinct ones drawn with ``SAMPLE_SEED``."""
+    if n * (n - 1) * (n - 2) // 6 <= limit:
+        return np.fromiter(combinations(range(n), 3), dtype=np.dtype((np.int64, 3)))
+    rng = np.random.default_rng(SAMPLE_SEED)
+    codes = np.zeros(0, np.int64)
+    while len(codes) < limit:
+        drawn = np.sort(rng.integers(0, n, (2 * limit, 3)), axis=1)
+        drawn = drawn[(drawn[:, 0] < drawn[:, 1]) & (drawn[:, 1] < drawn[:, 2])]
+        codes = np.unique(np.concatenate([codes, (drawn[:, 0] * n + drawn[:, 1]) * n + drawn[:, 2]]))
+    codes = np.sort(rng.choice(codes, limit, replace=False))
+    return np.stack([codes // (n * n), codes // n % n, codes % n], axis=1)
 
 
 def _quaternion_matrices(q: np.ndarray) -> np.ndarray:
@@ -118,7 +139,7 @@ def _squared_errors(A: np.ndarray, b: np.ndarray, src: np.ndarray, dst: np.ndarr
 def register_by_horn(pred_centres: np.ndarray, gt_centres: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     """Registration error (n_valid, K) of every finite predicted centre under each threshold's best model.
 
-    Exhaustive over camera triplets: a Horn fit per triplet, a Kabsch refit on each distinct
+    Over camera triplets (all of them, or a sample above ``MAX_TRIPLETS``): a Horn fit per triplet, a Kabsch refit on each distinct
     inlier set of more than 2 cameras (once, in the order the original first meets it), and per threshold the refit with the most inliers
     (then the least total squared error) wins. Non-finite predicted centres are dropped;
     cameras with no model get an infinite error.
@@ -143,7 +164,7 @@ def register_by_horn(pred_centres: np.ndarray, gt_centres: np.ndarray, threshold
     best_err = np.full((n, k), np.inf)
     if n < 3:
         return best_err
-    triplets = np.fromiter(combinations(range(n), 3), dtype=np.dtype((np.int64, 3)))
+    triplets = triplets_to_try(n)
     chunk = max(1, _WORK_ITEMS // (n * k))
     refitted: set[bytes] = set()
     with np.errstate(invalid="ignore", over="ignore"):

@@ -15,25 +15,22 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.infra.progress import progress
 from pipeline.io.images import read_image
 from pipeline.io.pairs_file import Pair
 from pipeline.matchers.sift import SiftMatcher
-from pipeline.pairing.similarity import pairs_from_similarity
+from pipeline.pairing.similarity import BLOCK, pairs_from_descriptors
 
 logger = logging.getLogger(__name__)
 
 KMEANS_ITERS = 20
 KMEANS_SAMPLES = 20000  # descriptors sampled (evenly over the images) to learn the vocabulary
+VOCABULARY_IMAGES = 200  # images those descriptors come from, at most (spread evenly over a larger scene)
 SEED = 0
 
 
-def local_descriptors(image_dir: Path, names: list[str], max_size: int, max_keypoints: int) -> list[np.ndarray]:
-    """RootSIFT descriptors (float32 (n, 128), unit L2 norm) of every image, at ``max_size``."""
-    return local_descriptors_at([Path(image_dir) / name for name in names], max_size, max_keypoints)
-
-
 def local_descriptors_at(paths: list[Path], max_size: int, max_keypoints: int) -> list[np.ndarray]:
-    """:func:`local_descriptors` of the image files ``paths``."""
+    """RootSIFT descriptors (float32 (n, 128), unit L2 norm) of the image files ``paths``, at ``max_size``."""
     sift = SiftMatcher(max_size=max_size, max_keypoints=max_keypoints, root_sift=True)
     out = []
     for path in paths:
@@ -46,14 +43,36 @@ def nearest_images(database: list[Path], queries: list[Path], conf: dict, k: int
     """For each query image, the indices of the ``k`` database images most similar to it by VLAD (vocabulary
     learned on the database images; ``conf``: ``pairs.retrieval``), most similar first."""
     size, count = int(conf["max_size"]), int(conf["max_keypoints"])
-    local = local_descriptors_at(database, size, count)
-    centres = vocabulary(local, int(conf["vocabulary_size"]))
-    if centres is None:
+    found = vlad_descriptors(database, conf)
+    if found is None:
         return [list(range(min(k, len(database)))) for _ in queries]
-    db = np.stack([vlad(d, centres) for d in local])
+    db, centres = found
     query = np.stack([vlad(d, centres) for d in local_descriptors_at(queries, size, count)])
     sim = query @ db.T
     return [list(np.argsort(-row, kind="stable")[:k]) for row in sim]
+
+
+def vlad_descriptors(paths: list[Path], conf: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """VLAD descriptors (N, k * 128) of the image files ``paths`` and the vocabulary learned on them (``conf``:
+    ``pairs.retrieval``); None when the images sampled for the vocabulary have no feature at all.
+
+    The local descriptors of at most ``VOCABULARY_IMAGES`` images are held at once (those the vocabulary is learned
+    on, :func:`vocabulary_images`); every other image's are pooled into its VLAD vector as soon as they are
+    extracted, so memory does not grow with the number of images.
+    """
+    size, count = int(conf["max_size"]), int(conf["max_keypoints"])
+    sample = vocabulary_images(len(paths))
+    local = dict(zip(sample, local_descriptors_at([paths[i] for i in sample], size, count)))
+    centres = vocabulary([local[i] for i in sample], int(conf["vocabulary_size"]))
+    if centres is None:
+        return None
+    out = np.zeros((len(paths), centres.size), np.float32)
+    for i, path in enumerate(progress(paths, desc="retrieval", unit="image") if len(paths) > len(sample) else paths):
+        desc = local.pop(i) if i in local else local_descriptors_at([path], size, count)[0]
+        if len(desc) == 0:
+            logger.warning("%s: no SIFT features for retrieval; its descriptor is zero (similarity 0 to every image)", path)
+        out[i] = vlad(desc, centres)
+    return out, centres
 
 
 def _sq_distances(x: np.ndarray, centres: np.ndarray) -> np.ndarray:
@@ -118,31 +137,41 @@ def vocabulary(local: list[np.ndarray], size: int) -> np.ndarray | None:
     return kmeans(sample, k, KMEANS_ITERS, SEED) if k >= 1 else None
 
 
+def vocabulary_images(n: int) -> list[int]:
+    """Indices of the images whose descriptors learn the vocabulary: all of them up to ``VOCABULARY_IMAGES``, else
+    that many spread evenly over the scene (so memory does not grow with the scene)."""
+    if n <= VOCABULARY_IMAGES:
+        return list(range(n))
+    return sorted({int(i) for i in np.linspace(0, n - 1, VOCABULARY_IMAGES).round()})
+
+
 def global_descriptors(image_dir: Path, names: list[str], conf: dict) -> np.ndarray:
-    """VLAD descriptor (N, k * 128) of every image, vocabulary learned on these images (``conf``: ``pairs.retrieval``)."""
-    local = local_descriptors(Path(image_dir), names, int(conf["max_size"]), int(conf["max_keypoints"]))
-    for name, desc in zip(names, local):
-        if len(desc) == 0:
-            logger.warning("%s: no SIFT features for retrieval; its descriptor is zero (similarity 0 to every image)",
-                           Path(image_dir) / name)
-    centres = vocabulary(local, int(conf["vocabulary_size"]))
-    if centres is None:
-        raise ValueError(f"{image_dir}: no SIFT features in any of the {len(names)} images; cannot build a vocabulary")
-    return query_expansion(np.stack([vlad(d, centres) for d in local]), int(conf["query_expansion"]))
+    """VLAD descriptor (N, k * 128) of every image, vocabulary learned on these images, after query expansion
+    (``conf``: ``pairs.retrieval``; :func:`vlad_descriptors`)."""
+    found = vlad_descriptors([Path(image_dir) / name for name in names], conf)
+    if found is None:
+        sampled = len(vocabulary_images(len(names)))
+        what = f"any of the {len(names)} images" if sampled == len(names) else f"the {sampled} images sampled"
+        raise ValueError(f"{image_dir}: no SIFT features in {what}; cannot build a vocabulary")
+    return query_expansion(found[0], int(conf["query_expansion"]))
 
 
 def query_expansion(descriptors: np.ndarray, n: int) -> np.ndarray:
     """Average query expansion: each L2-normalised descriptor plus its ``n`` most similar others, re-normalised.
 
-    ``n`` is capped at a quarter of the other images, so small scenes are not smoothed into identical vectors.
+    ``n`` is capped at a quarter of the other images, so small scenes are not smoothed into identical vectors. The
+    similarities are computed ``BLOCK`` rows at a time.
     """
     n = min(n, (len(descriptors) - 1) // 4)
     if n <= 0:
         return descriptors
-    sim = descriptors @ descriptors.T
-    np.fill_diagonal(sim, np.inf)  # the image itself comes first
-    order = np.argsort(-sim, axis=1, kind="stable")[:, : n + 1]
-    expanded = descriptors[order].sum(axis=1)
+    expanded = np.zeros_like(descriptors)
+    for i0 in range(0, len(descriptors), BLOCK):
+        i1 = min(len(descriptors), i0 + BLOCK)
+        sim = descriptors[i0:i1] @ descriptors.T
+        sim[np.arange(i1 - i0), np.arange(i0, i1)] = np.inf  # the image itself comes first
+        order = np.argsort(-sim, axis=1, kind="stable")[:, : n + 1]
+        expanded[i0:i1] = descriptors[order].sum(axis=1)
     return expanded / (np.linalg.norm(expanded, axis=1, keepdims=True) + 1e-12)
 
 
@@ -150,8 +179,8 @@ def retrieval_pairs(image_dir: Path, names: list[str], conf: dict) -> list[Pair]
     """Pairs by global VLAD similarity (``conf``: ``pairs.retrieval``), every image with partners, connected
     when ``conf["connect"]``."""
     descriptors = global_descriptors(image_dir, names, conf)
-    return pairs_from_similarity(
-        names, descriptors @ descriptors.T, top_k=int(conf["top_k"]), min_similarity=float(conf["min_similarity"]),
+    return pairs_from_descriptors(
+        names, descriptors, top_k=int(conf["top_k"]), min_similarity=float(conf["min_similarity"]),
         max_extra=int(conf["max_extra"]), min_pairs_per_image=int(conf["min_pairs_per_image"]),
         connect=bool(conf["connect"]),
     )

@@ -4,14 +4,22 @@ overrun its share is reconstructed with a cheaper config instead of eating later
 Pass it as ``pipeline.run.runner.run(..., budget=budget)``; it serves scenes and IMC2025 datasets alike (a
 unit: anything with a ``key`` and its image ``names``). Before each unit it
 
-* measures how long the previous scene took (elapsed time between two ``plan`` calls), as seconds
-  per unit of work, where a scene's work is its expected number of pairs plus its images;
+* predicts each scene's full-config seconds from its image count and image sizes
+  (:func:`pipeline.run.cost.predict_scene`: the scene's "work");
+* measures how long the previous scene took (elapsed time between two ``plan`` calls) against its
+  prediction: the correction, measured time over predicted time of the scenes run so far (before
+  any, ``correction``: 1 trusts the reference machine's rates);
 * gives the scene ``share = time left * work / work of the scenes not done yet``;
-* picks the first level of ``LEVELS`` whose estimated time fits the share (before any measurement,
-  with no prior rate, the full config), and returns the config changed for that level;
+* picks the first level of ``LEVELS`` whose estimated time (prediction x correction x the level's
+  cost) fits the share, and returns the config changed for that level; before anything is measured
+  the prediction may be off by the machine (a GPU, a slower CPU), so it then has to fit twice over
+  (``UNMEASURED_MARGIN``) before a level is skipped;
 * when nearly out of time (less than ``reserve_seconds`` left) with nothing measured yet, returns the
   cheapest level (low-resolution SIFT, few keypoints and pairs) so the remaining scenes still get quick
-  poses; once a rate is measured, the estimate decides (the cheapest level when none fits).
+  poses; once measured, the estimate decides (the cheapest level when none fits).
+
+Each decision keeps the prediction and, once the scene is done (``finish`` after the last one), what
+it took: the notebook prints them side by side.
 
 The runner writes fallback rows for every image it cannot register, so whatever the budget decides
 the submission keeps every row. One ``TimeBudget`` serves one ``run`` call (``elapsed`` restarts at
@@ -25,11 +33,13 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from pipeline.config import with_values
 from pipeline.infra.deadline import Deadline
 from pipeline.infra.failures import InputError
 from pipeline.layout import SceneInput
+from pipeline.run.cost import mean_megapixels, predict_scene
 
 logger = logging.getLogger(__name__)
 
@@ -46,6 +56,9 @@ class Level:
     scale: float
     cost: float
     sift: bool = False
+
+
+UNMEASURED_MARGIN = 2.0  # before any scene is measured, a level is skipped only when half its estimate overruns
 
 
 LEVELS: tuple[Level, ...] = (
@@ -86,23 +99,17 @@ class Decision:
     level: str
     elapsed: float
     share: float
-    estimate: float | None
+    estimate: float  # full-config seconds: the prediction times the correction at the time
     changes: dict[str, tuple[object, object]] = field(default_factory=dict)
+    predicted: float = 0.0  # seconds predicted at the chosen level (estimate x its cost)
+    took: float | None = None  # seconds it took (set when the next scene starts, or by finish)
 
     def describe(self) -> str:
-        """One line: level, share, estimate and each changed key ``old -> new``."""
-        est = f"{self.estimate:.0f}s" if self.estimate is not None else "unknown"
+        """One line: level, share, estimate, each changed key ``old -> new``, and the time taken."""
         changed = ", ".join(f"{k} {a} -> {b}" for k, (a, b) in self.changes.items()) or "no changes"
-        return f"{self.scene}: level {self.level} (share {self.share:.0f}s, full-config estimate {est}; {changed})"
-
-
-def scene_work(n_images: int, pairs_conf: Mapping) -> float:
-    """Expected work of a scene: its number of pairs (exhaustive or ``top_k`` per image) plus its images."""
-    if "exhaustive" in pairs_conf["strategies"] or n_images < int(pairs_conf["exhaustive_below"]):
-        pairs = n_images * (n_images - 1) / 2
-    else:
-        pairs = n_images * int(pairs_conf["retrieval"]["top_k"])
-    return float(pairs + n_images)
+        took = f"; predicted {self.predicted:.0f}s, took {self.took:.0f}s" if self.took is not None else ""
+        return (f"{self.scene}: level {self.level} (share {self.share:.0f}s, full-config estimate {self.estimate:.0f}s; "
+                f"{changed}{took})")
 
 
 def _round32(value: float) -> int:
@@ -141,20 +148,25 @@ class TimeBudget:
     """Splits ``total_seconds`` over the scenes of one run; ``plan`` is the hook ``run`` calls per scene.
 
     ``images_per_scene`` maps ``dataset/scene`` keys to image counts (scenes ``plan`` meets that are
-    not listed are added with their own count). ``seconds_per_unit`` is an optional prior rate (seconds
-    per pair-or-image at the full config) used until a scene has been measured; ``reserve_seconds``
-    is the time left below which every scene gets the cheapest level. ``clock`` (seconds, default
-    ``time.monotonic``) is what the units' deadlines are measured with.
+    not listed are added with their own count), ``megapixels`` optionally their mean image size (else
+    read from the images' headers when ``plan`` meets the scene, 0.3 for scenes not met yet).
+    ``correction`` is the prior factor on the predictions until a scene has been measured; ``device``
+    where TopicFM runs (cpu | cuda); ``reserve_seconds`` is the time left below which every scene gets
+    the cheapest level. ``clock`` (seconds, default ``time.monotonic``) is what the units' deadlines
+    are measured with.
     """
 
-    def __init__(self, total_seconds: float, images_per_scene: Mapping[str, int], seconds_per_unit: float | None = None,
+    def __init__(self, total_seconds: float, images_per_scene: Mapping[str, int], correction: float = 1.0,
                  reserve_seconds: float = 120.0, levels: tuple[Level, ...] = LEVELS,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, megapixels: Mapping[str, float] | None = None,
+                 device: str = "cpu") -> None:
         if total_seconds <= 0:
             logger.warning("time budget of %.0fs: every scene gets the cheapest config", total_seconds)
         self.total_seconds = float(total_seconds)
         self.images = dict(images_per_scene)
-        self.prior_rate = seconds_per_unit
+        self.megapixels = dict(megapixels or {})
+        self.device = device
+        self.prior = float(correction)
         self.reserve_seconds = float(reserve_seconds)
         self.levels = levels
         self.clock = clock
@@ -165,19 +177,29 @@ class TimeBudget:
         self._current: tuple[str, float, float] | None = None  # scene, elapsed at its start, its work * cost
 
     @property
-    def rate(self) -> float | None:
-        """Measured seconds per unit of full-config work (the prior until a scene has been measured)."""
+    def measured(self) -> bool:
+        """Whether a scene of this run has been measured."""
+        return sum(self._units.values()) > 0
+
+    @property
+    def correction(self) -> float:
+        """Measured seconds over predicted seconds of the scenes run so far (the prior before any)."""
         units = sum(self._units.values())
         if units > 0:
             return sum(self._seconds.get(k, 0.0) for k in self._units) / units
-        return self.prior_rate
+        return self.prior
+
+    def work(self, key: str, config: dict) -> float:
+        """Predicted full-config seconds of scene ``key`` (:func:`pipeline.run.cost.predict_scene`)."""
+        return predict_scene(self.images[key], self.megapixels.get(key, 0.3), config, self.device).total
 
     def record(self, key: str, seconds: float) -> None:
         """Add time already spent on scene ``key`` before this run (e.g. matching it in a stage-by-stage
         run); it counts once this run has measured the scene, so cached stages do not make it look cheap."""
         self._seconds[key] = self._seconds.get(key, 0.0) + float(seconds)
 
-    def _finish_current(self, elapsed: float) -> None:
+    def finish(self, elapsed: float) -> None:
+        """The scene ``plan`` was last called for is done at ``elapsed`` seconds since the run started."""
         if self._current is None:
             return
         key, start, units = self._current
@@ -185,35 +207,36 @@ class TimeBudget:
         if elapsed >= start and units > 0:
             self._seconds[key] = self._seconds.get(key, 0.0) + elapsed - start
             self._units[key] = units
+        self.decisions[-1].took = max(0.0, elapsed - start)
         self._current = None
 
     def plan(self, scene: SceneInput, config: dict, elapsed: float) -> dict:
         """The config for ``scene`` (a scene or an IMC2025 dataset: its ``key`` and ``names``) given ``elapsed``
         seconds since the run started (see the module docstring); ``decisions[-1].share`` is its time."""
-        self._finish_current(elapsed)
+        self.finish(elapsed)
         self.images.setdefault(scene.key, len(scene.names))
-        pairs_conf = config["pairs"]
-        work = scene_work(self.images[scene.key], pairs_conf)
-        pending = work + sum(scene_work(n, pairs_conf) for k, n in self.images.items() if k != scene.key and k not in self._done)
+        if scene.key not in self.megapixels and getattr(scene, "image_dir", None) is not None:
+            self.megapixels[scene.key] = mean_megapixels([Path(scene.image_dir) / n for n in scene.names])
+        work = self.work(scene.key, config)
+        pending = work + sum(self.work(k, config) for k in self.images if k != scene.key and k not in self._done)
         left = self.total_seconds - elapsed
         share = max(0.0, left) * work / pending if pending > 0 else max(0.0, left)
-        rate = self.rate
-        estimate = rate * work if rate is not None else None
+        estimate = self.correction * work
+        margin = 1.0 if self.measured else UNMEASURED_MARGIN
 
-        if estimate is None and left <= self.reserve_seconds:
+        if not self.measured and left <= self.reserve_seconds:
             level, why = self.levels[-1], f"nearly out of time ({left:.0f}s left, reserve {self.reserve_seconds:.0f}s)"
-        elif estimate is None:
-            level, why = self.levels[0], "no measurement yet"
         else:
-            fitting = [lv for lv in self.levels if estimate * lv.cost <= share]
+            fitting = [lv for lv in self.levels if estimate * lv.cost <= share * margin]
             level = fitting[0] if fitting else self.levels[-1]
-            why = f"estimate {estimate * level.cost:.0f}s at this level"
+            why = (f"estimate {estimate * level.cost:.0f}s at this level"
+                   + ("" if self.measured else " (nothing measured yet: the reference machine's rates)"))
         scene_config, changes = degrade(config, level)
-        decision = Decision(scene.key, level.name, elapsed, share, estimate, changes)
+        decision = Decision(scene.key, level.name, elapsed, share, estimate, changes, predicted=estimate * level.cost)
         self.decisions.append(decision)
         log = logger.info if level is self.levels[0] else logger.warning
         log("time budget: %s; %s", decision.describe(), why)
-        self._current = (scene.key, elapsed, work * level.cost)
+        self._current = (scene.key, elapsed, work * level.cost)  # correction: seconds per predicted second
         return scene_config
 
     def deadline(self) -> Deadline:
@@ -222,9 +245,11 @@ class TimeBudget:
 
     def table(self) -> str:
         """The decisions so far as a Markdown table."""
-        lines = ["| scene | level | started at | share | full-config estimate | changes |", "|---|---|---|---|---|---|"]
+        lines = ["| scene | level | started at | share | full-config estimate | predicted | took | changes |",
+                 "|---|---|---|---|---|---|---|---|"]
         for d in self.decisions:
-            est = f"{d.estimate:.0f}s" if d.estimate is not None else "-"
+            took = f"{d.took:.0f}s" if d.took is not None else "-"
             changes = "; ".join(f"{k}: {a} -> {b}" for k, (a, b) in d.changes.items()) or "-"
-            lines.append(f"| {d.scene} | {d.level} | {d.elapsed:.0f}s | {d.share:.0f}s | {est} | {changes} |")
+            lines.append(f"| {d.scene} | {d.level} | {d.elapsed:.0f}s | {d.share:.0f}s | {d.estimate:.0f}s | "
+                         f"{d.predicted:.0f}s | {took} | {changes} |")
         return "\n".join(lines)

@@ -287,6 +287,8 @@ def _units_in_order(plan: Plan, work: Path, config: dict, matchers: MatcherProvi
         plan.write(out, entries)
         results.append(result)
         logger.info("%s: %s", unit.key, result.one_line())
+    if budget is not None:
+        budget.finish(budget.clock() - started)
     return results
 
 

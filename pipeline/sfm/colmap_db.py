@@ -120,3 +120,27 @@ def _from_files(model: str, priors: dict[str, CameraPrior], groups: dict[str, in
     """The body of :func:`build_database`, in the child process."""
     raw = read_merged_matches(keypoints_path, pairs)
     return write_database(out, priors, read_keypoints(keypoints_path), raw, read_verified(verified_path), groups, model)
+
+
+def write_part_database(source: Path, names: set[str], out: Path) -> int:
+    """A database of the images ``names`` of ``source`` only (a part of a large scene, :mod:`pipeline.sfm.partitioned`):
+    their cameras, keypoints and the two-view geometries between them, every image and camera keeping its id (so
+    the models of several parts name the same images alike); returns the number of images written."""
+    with pycolmap.Database.open(str(source)) as src:
+        images = [im for im in src.read_all_images() if im.name in names]
+        ids = {im.image_id for im in images}
+        cameras = {c.camera_id: c for c in src.read_all_cameras() if c.camera_id in {im.camera_id for im in images}}
+        keypoints = {im.image_id: src.read_keypoints(im.image_id) for im in images}
+        pair_ids, geometries = src.read_two_view_geometries()
+    with pycolmap.Database.open(str(out)) as db, pycolmap.DatabaseTransaction(db):
+        for camera_id in sorted(cameras):
+            db.write_camera(cameras[camera_id], use_camera_id=True)
+        for image in sorted(images, key=lambda im: im.image_id):
+            db.write_image(pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id),
+                           use_image_id=True)
+            db.write_keypoints(image.image_id, keypoints[image.image_id])
+        for pair_id, tvg in zip(pair_ids, geometries):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if a in ids and b in ids:
+                db.write_two_view_geometry(a, b, tvg)
+    return len(images)

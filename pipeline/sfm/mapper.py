@@ -1,6 +1,10 @@
 """Sparse reconstruction of a COLMAP database with pycolmap (incremental by default, global as an option),
 as the mapping stage and the camera check use it.
 
+A database of more than ``partition.above`` images is mapped in parts (:mod:`pipeline.sfm.partitioned`): each
+part's own database is mapped by :func:`map_part` (one after the other here, or by any executor given, e.g. Ray
+tasks), then the parts' models are joined and go on as one incremental mapping's models would.
+
 Models are written to ``<out>/<k>/``, largest first; the one with the most registered images is the result.
 All of COLMAP's work runs in a child process (:func:`pipeline.infra.isolation.run_isolated`), stopped past
 the time limit ``run.colmap_timeout_s``; incremental mapping is asked to finish by a soft limit (half of it,
@@ -12,6 +16,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +24,14 @@ import pycolmap
 
 from pipeline.infra.isolation import report_progress, run_isolated
 from pipeline.infra.paths import remove_tree
+from pipeline.infra.progress import progress
 from pipeline.io.models import Models, best_model, largest_first, load_models, poses_by_name
 from pipeline.sfm import principal_point
+from pipeline.sfm.colmap_db import write_part_database
 from pipeline.sfm.geometry import similarity
 from pipeline.sfm.known_poses import posed_reconstruction
 from pipeline.sfm.merging import merge_models, with_best
+from pipeline.sfm.partitioned import join_parts, plan_parts
 
 logger = logging.getLogger(__name__)
 
@@ -239,8 +247,82 @@ def run(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, t
     return run_with_info(conf, seed, database, image_dir, out_dir, timeout, isolated, soft)[0]
 
 
+PartJob = tuple[dict, int, Path, Path, Path, "float | None"]  # the arguments of map_part
+PartsExecutor = Callable[[list[PartJob], "float | None"], list[dict]]  # part jobs, time limit -> their infos
+
+
+def map_parts_here(jobs: list[PartJob], timeout: float | None) -> list[dict]:
+    """Map the parts one after the other, each in a child process (the default executor of the parts)."""
+    return [run_isolated(map_part, job, f"mapping of part {k + 1}/{len(jobs)} ({job[2]})", timeout,
+                         disk=Path(job[4]).parent)
+            for k, job in enumerate(progress(jobs, desc="mapping parts", unit="part"))]
+
+
+def _partitioned(conf: dict, database: Path) -> bool:
+    """Whether ``database`` is mapped in parts: incremental mapping from scratch of more than ``partition.above``
+    images (0: never)."""
+    above = int(conf["partition"]["above"])
+    if not above or conf["method"] != "incremental" or conf.get("grow_from"):
+        return False
+    with pycolmap.Database.open(str(database)) as db:
+        return db.num_images() > above
+
+
+def _map_parts(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None,
+               soft: float | None, executor: PartsExecutor | None) -> tuple[Path, dict]:
+    """Every part of ``database`` mapped into ``<out_dir>.parts/<k>/``; that folder and what happened."""
+    part = conf["partition"]
+    parts = plan_parts(database, int(part["max_images"]), int(part["overlap"]))
+    folder = out_dir.with_name(out_dir.name + ".parts")
+    remove_tree(folder, out_dir.parent)
+    folder.mkdir(parents=True)
+    sizes = [len(p) for p in parts]
+    logger.info("mapping in %d parts of %s images each, the overlap included (partition.above %s)", len(parts),
+                f"{min(sizes)}-{max(sizes)}" if sizes else "0", part["above"])
+    # Each part is a COLMAP call of its own, with its own soft limit (half of the hard one); a time budget's shorter
+    # limit is shared by the parts (three quarters of it: the join and the passes after it get the rest).
+    share = soft
+    if soft is not None and (timeout is None or soft < timeout / 2 - 1):
+        share = 0.75 * soft / max(1, len(parts))
+    jobs: list[PartJob] = []
+    for k, names in enumerate(parts):
+        (folder / str(k)).mkdir()
+        db = folder / str(k) / "database.db"
+        write_part_database(database, set(names), db)
+        jobs.append((conf, seed, db, image_dir, folder / str(k) / "models", share))
+    infos = (executor or map_parts_here)(jobs, timeout)
+    for _, _, db, _, _, _ in jobs:
+        db.unlink(missing_ok=True)
+    return folder, {"parts": [len(p) for p in parts], "time_limited": any(i.get("time_limited") for i in infos),
+                    "nodes": sorted({i["node"] for i in infos if i.get("node")})}
+
+
+def map_part(conf: dict, seed: int, database: Path, image_dir: Path, out: Path, soft: float | None) -> dict:
+    """Map one part's database into ``out/<k>/`` (the models of at least ``min_model_size`` images, largest first,
+    the folder replaced at the end); returns ``{"registered": [...], "time_limited": bool}``. ``database`` is changed (COLMAP
+    adds rigs and frames): give it a part database of its own."""
+    clock = _Clock(soft)
+    out = Path(out)
+    partial = out.with_name(out.name + ".partial")
+    remove_tree(partial, out.parent)
+    scratch = partial / "scratch"
+    scratch.mkdir(parents=True)
+    models = dict(pycolmap.incremental_mapping(str(database), str(image_dir), str(scratch),
+                                               _incremental_options(conf, seed, clock=clock)))
+    clock.check()
+    remove_tree(scratch, partial)
+    kept = largest_first({k: m for k, m in models.items() if m.num_reg_images() >= int(conf["min_model_size"])})
+    for k, rec in kept.items():
+        (partial / str(k)).mkdir()
+        rec.write(str(partial / str(k)))
+    remove_tree(out, out.parent)
+    partial.rename(out)
+    return {"registered": [m.num_reg_images() for m in kept.values()], "time_limited": clock.limited}
+
+
 def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None = None,
-                  isolated: bool = True, soft: float | None = None, fixed_intrinsics: bool = False) -> tuple[Models, dict]:
+                  isolated: bool = True, soft: float | None = None, fixed_intrinsics: bool = False,
+                  parts_executor: PartsExecutor | None = None) -> tuple[Models, dict]:
     """:func:`run`, plus what happened: ``{"time_limited": bool}`` (the soft limit, ``soft`` seconds or half
     of ``timeout``, was reached, so the models may lack images a longer run would register).
 
@@ -251,21 +333,40 @@ def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_di
     runs in a child process, stopped (IsolatedTimeout) past ``timeout`` seconds (``isolated=False``:
     in this process, without the hard limit). COLMAP writes into a database it maps (it adds rigs and
     frames), so the mapping reads a copy: ``database`` stays as its stage wrote it. ``fixed_intrinsics``: no
-    adjustment changes a camera's intrinsics (known cameras, ``cameras.known: fixed``).
+    adjustment changes a camera's intrinsics (known cameras, ``cameras.known: fixed``). A database of more than
+    ``partition.above`` images is mapped in parts first (:func:`map_part` for each, through ``parts_executor``,
+    one after the other in child processes by default), and their models joined go on as the mapper's would.
     """
     out_dir = Path(out_dir)
     if soft is None and timeout is not None:
         soft = timeout / 2
-    call = ({**conf, "fixed_intrinsics": bool(fixed_intrinsics)}, int(seed), Path(database), Path(image_dir), out_dir, soft)
-    if isolated:
-        info = run_isolated(_map, call, f"mapping of {database}", timeout, disk=out_dir.parent)
-    else:
-        info = _map(*call)
+    conf = {**conf, "fixed_intrinsics": bool(fixed_intrinsics)}
+    parts, parted = None, {}
+    started = time.monotonic()
+    if _partitioned(conf, Path(database)):
+        parts, parted = _map_parts(conf, int(seed), Path(database), Path(image_dir), out_dir, timeout, soft,
+                                   parts_executor)
+        if soft is not None and timeout is not None and soft < timeout / 2 - 1:  # a time budget's limit: what is left
+            soft = max(1.0, soft - (time.monotonic() - started))
+    call = (conf, int(seed), Path(database), Path(image_dir), out_dir, soft, parts)
+    try:
+        if isolated:
+            info = run_isolated(_map, call, f"mapping of {database}", timeout, disk=out_dir.parent)
+        else:
+            info = _map(*call)
+    finally:
+        if parts is not None:
+            remove_tree(parts, out_dir.parent)
+    if parted:
+        info = {**info, "parts": parted["parts"], "time_limited": info["time_limited"] or parted["time_limited"],
+                **({"nodes": parted["nodes"]} if parted["nodes"] else {})}
     return load_models(out_dir), info
 
 
-def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, soft_limit: float | None) -> dict:
-    """The body of :func:`run_with_info`, in the child process: writes ``out_dir``, returns its info."""
+def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, soft_limit: float | None,
+         parts: Path | None = None) -> dict:
+    """The body of :func:`run_with_info`, in the child process: writes ``out_dir``, returns its info. ``parts``: the
+    folder of the parts' models (:func:`_map_parts`), joined instead of mapping the database."""
     clock = _Clock(soft_limit)
     partial = out_dir.with_name(out_dir.name + ".partial")
     remove_tree(partial, out_dir.parent)
@@ -276,11 +377,22 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     mapper_sizes: list[int] = []
     grown = _grow(conf, seed, database, image_dir, scratch, clock) if conf.get("grow_from") else None
     grew: dict = {}
+    adjusted = None  # the joined parts' model: adjusted by the join already
     if grown is not None:
         start, old, grew = grown
         models = {0: start}
     elif conf["method"] == "incremental":
-        models = _attempts(conf, seed, database, image_dir, scratch, clock)
+        if parts is not None:
+            m = conf["merge"]
+            triangulation = _incremental_options(conf, seed)
+            triangulation.min_num_matches = 1  # every verified pair of the database makes tracks
+            pieces = [rec for folder in sorted(parts.iterdir(), key=lambda p: int(p.name)) if folder.name.isdigit()
+                      for rec in load_models(folder / "models").values()]
+            models = join_parts(pieces, database, image_dir, scratch / "join", triangulation, _ba_options(conf),
+                                int(m["min_inliers"]), float(m["max_relative_error"]), seed)
+            adjusted = models.get(0)
+        else:
+            models = _attempts(conf, seed, database, image_dir, scratch, clock)
         mapper_sizes = sorted((m.num_reg_images() for m in models.values()), reverse=True)
         if len(models) > 1:
             logger.info("mapping: the mapper gave %d models (%s images)", len(models), ", ".join(map(str, mapper_sizes)))
@@ -296,9 +408,8 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
         models = dict(pycolmap.global_mapping(str(database), str(image_dir), str(scratch), _global_options(conf, seed)))
     else:
         raise ValueError(f"mapping.method must be 'incremental' or 'global', got {conf['method']!r}")
-    if conf["final_ba"] and models:
-        best = models[best_model(models)]
-        pycolmap.bundle_adjustment(best, _ba_options(conf))
+    if conf["final_ba"] and models and models[best_model(models)] is not adjusted:
+        pycolmap.bundle_adjustment(models[best_model(models)], _ba_options(conf))
     if grew:  # the mapper and the adjustments normalise the frame: put the model back in the one it had
         models[0] = _in_frame_of(models[0], old)
     pp = conf["principal_point"]

@@ -109,6 +109,15 @@ class Context:
         value = self.run.get("colmap_timeout_s")
         return None if value is None else float(value)
 
+    def parts_executor(self) -> Any:
+        """Who maps the parts of a large scene (:data:`pipeline.sfm.mapper.PartsExecutor`): Ray tasks with
+        ``run.executor: ray``, else None (one after the other on this machine)."""
+        if self.run.get("executor") != "ray":
+            return None
+        from pipeline.ray.mapping import parts_executor  # imports ray: only when asked for
+
+        return parts_executor(self.run["ray"])
+
     def mapping_limits(self) -> tuple[float | None, float | None]:
         """(soft, hard) seconds for one mapping: half of ``run.colmap_timeout_s`` and all of it, the soft one
         cut to what the time budget leaves (:meth:`pipeline.infra.deadline.Deadline.mapping_seconds`), the hard

@@ -1,8 +1,12 @@
 """The camera check: whether the cameras the database stage shared were right to share, and the scene's
 final models in ``sparse/<k>/``.
 
-When cameras were shared (``cameras.fallback_per_image``), the scene is mapped again with one camera per
-image, and the two are judged by registered images and by what the per-image model says of the sharing
+When cameras were shared (``cameras.fallback_per_image``) and the grouped model gives a reason to doubt
+the grouping (``cameras.fallback_when: doubt``, :func:`doubt`: its best model leaves images out, or its
+images' own focal lengths, each refitted alone against its points, spread above
+``cameras.doubt_focal_spread`` within a shared camera; ``always``: every scene), the scene is mapped
+again with one camera per image, and the two are judged by registered images and by what the per-image
+model says of the sharing
 (:func:`keep_per_image`). Where the per-image focal lengths of a shared camera's images disagree (their
 90th / 10th percentile above ``cameras.fallback_focal_spread``: two lenses of one image size without
 EXIF), per-image cameras are kept when they register more images, or as many while the grouped model's
@@ -23,14 +27,13 @@ import logging
 import math
 from pathlib import Path
 
-import numpy as np
-
 from pipeline.infra.deadline import MIN_MAPPING_S
 from pipeline.infra.failures import fatal_io_error
 from pipeline.infra.paths import remove_tree
 from pipeline.io.models import Models, best_model, copy_models, load_models
 from pipeline.io.pairs_file import read_pairs
 from pipeline.io.survey import read_survey
+from pipeline.sfm import focal_refit
 from pipeline.sfm.cameras import camera_groups, camera_priors
 from pipeline.sfm.colmap_db import build_database
 from pipeline.sfm.mapper import model_score, run_with_info
@@ -50,7 +53,14 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     if (cameras["fallback_per_image"] and len(set(groups.values())) < len(groups) and not conf["mapping"]["grow_from"]
             and not cameras["file"]
             and not done_info(mapped).get("time_limited") and (deadline is None or deadline.left() > MIN_MAPPING_S)):
-        decision = _check(conf, inputs, infos, groups, load_models(mapped), out)
+        grouped = load_models(mapped)
+        why = doubt(grouped, groups, float(cameras["doubt_focal_spread"]))
+        if why is None and cameras["fallback_when"] == "doubt":
+            logger.info("%s: the grouped model registers every image and its images' own focal lengths agree: "
+                        "no per-image camera check", inputs.scene().key)
+            decision = {"kept": "grouped", "doubt": None}
+        else:
+            decision = {**_check(conf, inputs, infos, groups, grouped, out), "doubt": why}
     if decision is None or decision["kept"] != "per_image":
         copy_models(mapped, out)
     models = load_models(out)
@@ -70,7 +80,7 @@ def _check(conf: dict, inputs: StageInputs, infos: dict, groups: dict[str, int],
                        inputs["keypoints"], inputs["verification"], read_pairs(inputs["pairs"]), alt_db,
                        inputs.context.colmap_timeout())
         alt, _ = run_with_info(conf["mapping"], int(conf["run"]["seed"]), alt_db, inputs.scene().image_dir, alt_out, hard,
-                               soft=soft)
+                               soft=soft, parts_executor=inputs.context.parts_executor())
     except (OSError, RuntimeError) as exc:  # a full disk, a COLMAP crash or timeout: the grouped model stands
         why = fatal_io_error(exc) or f"{type(exc).__name__}: {exc}"
         logger.warning("%s: the per-image camera check failed (%s); keeping the grouped model", key, why)
@@ -98,6 +108,22 @@ def _check(conf: dict, inputs: StageInputs, infos: dict, groups: dict[str, int],
             "focal_spread": round(spread, 4), "kept": "per_image" if keep else "grouped"}
 
 
+def doubt(grouped: Models, groups: dict[str, int], max_spread: float) -> str | None:
+    """Why the grouped model leaves the camera grouping in doubt (None: it does not): its best model misses some of
+    the ``groups``' images, or its images' refitted focal lengths (:mod:`pipeline.sfm.focal_refit`) spread above
+    ``max_spread`` within a shared camera."""
+    k = best_model(grouped)
+    if k is None:
+        return "no grouped model"
+    registered = sum(image.has_pose and image.name in groups for image in grouped[k].images.values())
+    if registered < len(groups):
+        return f"the grouped model registers {registered} of {len(groups)} images"
+    s = focal_refit.spread(focal_refit.refitted_focals(grouped[k]), groups)
+    if s > max_spread:
+        return f"its images' own focal lengths spread {s:.3f}x within a shared camera"
+    return None
+
+
 def focal_spread(models: Models, groups: dict[str, int]) -> float:
     """How far the per-image focal lengths of one shared camera's images disagree, in the best per-image model:
     the largest 90th / 10th percentile ratio over the groups with at least 2 registered images (1.0: agree)."""
@@ -105,12 +131,8 @@ def focal_spread(models: Models, groups: dict[str, int]) -> float:
     if k is None:
         return 1.0
     rec = models[k]
-    focals: dict[int, list[float]] = {}
-    for image in rec.images.values():
-        if image.has_pose and image.name in groups:
-            focals.setdefault(groups[image.name], []).append(float(rec.cameras[image.camera_id].mean_focal_length()))
-    spreads = [float(np.percentile(f, 90) / max(np.percentile(f, 10), 1e-9)) for f in focals.values() if len(f) >= 2]
-    return max(spreads, default=1.0)
+    focals = {im.name: float(rec.cameras[im.camera_id].mean_focal_length()) for im in rec.images.values() if im.has_pose}
+    return focal_refit.spread(focals, groups)
 
 
 def keep_per_image(grouped: tuple[int, int, float], per_image: tuple[int, int, float], spread: float,

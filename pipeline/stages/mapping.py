@@ -34,8 +34,9 @@ def run(conf: dict, inputs: StageInputs, out: Path) -> Path:
     soft, hard = inputs.context.mapping_limits()
     fixed = bool(conf["cameras"]["file"]) and conf["cameras"]["known"] == "fixed"
     models, mapped = run_with_info(conf["mapping"], int(conf["run"]["seed"]), inputs["database"], inputs.scene().image_dir,
-                                   out, hard, soft=soft, fixed_intrinsics=fixed)
+                                   out, hard, soft=soft, fixed_intrinsics=fixed,
+                                   parts_executor=inputs.context.parts_executor())
     note(out, models={k: m.num_reg_images() for k, m in models.items()}, mapper_models=mapped.get("mapper_models", []),
-         time_limited=mapped["time_limited"], **({"grew": mapped["grew"]} if "grew" in mapped else {}),
+         time_limited=mapped["time_limited"], **{k: mapped[k] for k in ("parts", "nodes", "grew") if k in mapped},
          **({"complete": False} if mapped["time_limited"] else {}))
     return out

@@ -14,6 +14,7 @@ import numpy as np
 from pipeline.io.atomic import atomic_path, write_csv_atomic, write_text_atomic
 from pipeline.synth.geometry import Plane, SynthScene, design_scene
 from pipeline.synth.render import TEXTURE_STYLES, render_views
+from pipeline.synth.street import design_street
 from pipeline.synth.turntable import design_turntable
 
 logger = logging.getLogger(__name__)
@@ -184,6 +185,8 @@ def make_scene(
     with the camera (:mod:`pipeline.synth.turntable`; with ``texture``, ``rotate_views`` and ``focal_scale``);
     ``look="hard"`` renders it as real captures of small plaster objects look (a darker object, a sheen on
     every face, cast shadows, a soft lens and JPEG: :mod:`pipeline.synth.render`).
+    ``layout="street"``: a camera walking past a long row of building fronts, each view overlapping only its
+    neighbours (:mod:`pipeline.synth.street`: the shape of large captures; no other option).
     """
     check_options(n_images, size, texture)
     key = (seed,)
@@ -201,8 +204,14 @@ def make_scene(
         if look not in (None, "daylight"):
             raise ValueError(f"the arc layout has the daylight look only, got {look!r}")
         look = "daylight"
+    elif layout == "street":
+        if (cameras != 1 or wide_baseline or gap_deg or tuple(principal_offset) != (0.0, 0.0) or focal_scale != 1.0
+                or rotate_views or texture != "normal" or look not in (None, "daylight")):
+            raise ValueError("the street layout takes no other option")
+        planes, views = design_street(key, n_images, size)
+        look = "daylight"
     else:
-        raise ValueError(f"layout must be 'arc' or 'turntable', got {layout!r}")
+        raise ValueError(f"layout must be 'arc', 'turntable' or 'street', got {layout!r}")
     names = [f"{i:04d}.png" for i in range(n_images)]
     result = SynthScene.from_views(Path(out_dir), dataset, scene, (size[0], size[1]), seed, names, planes, views)
     result.image_dir.mkdir(parents=True, exist_ok=True)
