@@ -179,6 +179,10 @@ def test_mapping_in_parts_registers_the_street_and_skips_the_undoubted_camera_ch
     # one camera, every image registered, the refitted focal lengths agree: no second (per-image) mapping
     assert done_info(parted_run / "synthetic" / "street" / "sparse")["fallback"] == {"kept": "grouped", "doubt": None}
     assert not (parted_run / "synthetic" / "street" / "sparse-per-image").exists()
+    # mapping in parts leaves the database as its stage wrote it: a rerun reuses every stage
+    again = run(street, parted_run / "again.csv", load_config(None, [*FAST, *PARTS]), parted_run)
+    assert set(again.scenes[0].status.values()) == {"cached"}
+    assert (parted_run / "again.csv").read_bytes() == (parted_run / "sub.csv").read_bytes()
 
 
 def _free_port() -> int:

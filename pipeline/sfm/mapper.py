@@ -13,8 +13,10 @@ or what the time budget leaves), keeping the models it has.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
+import sqlite3
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -264,18 +266,20 @@ def _partitioned(conf: dict, database: Path) -> bool:
     above = int(conf["partition"]["above"])
     if not above or conf["method"] != "incremental" or conf.get("grow_from"):
         return False
-    with pycolmap.Database.open(str(database)) as db:
-        return db.num_images() > above
+    # read-only SQLite: opening the database with pycolmap would write into it, and its stage would see it changed
+    with contextlib.closing(sqlite3.connect(f"{Path(database).resolve().as_uri()}?mode=ro", uri=True)) as db:
+        return int(db.execute("SELECT COUNT(*) FROM images").fetchone()[0]) > above
 
 
 def _map_parts(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None,
                soft: float | None, executor: PartsExecutor | None) -> tuple[Path, dict]:
     """Every part of ``database`` mapped into ``<out_dir>.parts/<k>/``; that folder and what happened."""
     part = conf["partition"]
-    parts = plan_parts(database, int(part["max_images"]), int(part["overlap"]))
     folder = out_dir.with_name(out_dir.name + ".parts")
     remove_tree(folder, out_dir.parent)
     folder.mkdir(parents=True)
+    database = Path(shutil.copy2(database, folder / "database.db"))  # pycolmap writes into what it opens
+    parts = plan_parts(database, int(part["max_images"]), int(part["overlap"]))
     sizes = [len(p) for p in parts]
     logger.info("mapping in %d parts of %s images each, the overlap included (partition.above %s)", len(parts),
                 f"{min(sizes)}-{max(sizes)}" if sizes else "0", part["above"])
