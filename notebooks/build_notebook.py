@@ -111,6 +111,7 @@ from pipeline.io.models import load_models
 from pipeline.matchers.provider import MatcherProvider
 from pipeline.outputs.visualize import plot_cameras, plot_model_3d, preview_pair
 from pipeline.run.budget import TimeBudget, budget_seconds
+from pipeline.run.cost import unit_megapixels
 from pipeline.run.runner import plan_run, run
 
 setup_logging()
@@ -192,7 +193,8 @@ unit's predicted time next to what it took; the scores are printed when the data
 
 RUN = '''\
 seconds_left = BUDGET_SECONDS - (time.monotonic() - NOTEBOOK_START)
-budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units}, device="cuda" if gpus else "cpu")
+budget = TimeBudget(seconds_left, {u.key: len(u.names) for u in plan.units}, megapixels=unit_megapixels(plan.units),
+                    device="cuda" if gpus else "cpu")
 summary = run(DATA, OUT, config, WORK, budget=budget)
 display(Markdown(summary.report()))
 # each unit's predicted time (from its image count, image sizes and the measured rates) next to what it took

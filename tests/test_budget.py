@@ -131,3 +131,23 @@ def test_time_recorded_before_the_run_counts_for_the_measured_rate(config: dict)
     budget.plan(scene("a", 10), config, 0.0)
     budget.plan(scene("b", 10), config, 5.0)  # cached stages: only 5 s in this run
     assert budget.correction == pytest.approx(1.0)
+
+
+def test_units_of_larger_images_get_a_larger_share(config: dict, tmp_path: Path) -> None:
+    import cv2
+    import numpy as np
+
+    from pipeline.run.cost import mean_megapixels, unit_megapixels
+
+    for name, (w, h) in (("small", (320, 240)), ("large", (2400, 1800))):
+        for i in range(3):
+            (tmp_path / name).mkdir(exist_ok=True)
+            cv2.imwrite(str(tmp_path / name / f"{i}.png"), np.zeros((h, w), np.uint8))
+    small = SceneInput("d", "small", tmp_path / "small", [Row(f"{i}.png", "d", "small", f"{i}.png") for i in range(3)])
+    large = SceneInput("d", "large", tmp_path / "large", [Row(f"{i}.png", "d", "large", f"{i}.png") for i in range(3)])
+    sizes = unit_megapixels([small, large])
+    assert sizes == {"d/small": pytest.approx(0.0768), "d/large": pytest.approx(4.32)}
+    assert mean_megapixels([tmp_path / "missing.png"]) == 0.3  # unreadable: the default, never an error
+    budget = TimeBudget(1000, {"d/small": 3, "d/large": 3}, megapixels=sizes)
+    budget.plan(small, config, 0.0)
+    assert budget.decisions[0].share < 500  # the other unit's images cost more: it keeps more of the time

@@ -217,4 +217,6 @@ def test_parts_mapped_on_a_two_node_ray_cluster_register_what_the_local_run_does
         assert (tmp_path / "sub.csv").read_bytes() == (parted_run / "sub.csv").read_bytes()
     finally:
         actors.shutdown()
+        if ray.is_initialized():  # this process joined the cluster: leave it before the cluster goes, or Ray ends
+            ray.shutdown()  # the process a minute after it loses the cluster (the rest of the suite with it)
         subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)

@@ -20,6 +20,7 @@ from pipeline.infra.failures import (
 from pipeline.infra.invocation import program
 from pipeline.infra.locks import run_lock
 from pipeline.run.budget import TimeBudget, budget_seconds
+from pipeline.run.cost import unit_megapixels
 from pipeline.run.results import STAGES
 from pipeline.run.runner import plan_run, run
 from pipeline.synth import make_scene
@@ -106,6 +107,7 @@ def cli(argv: list[str]) -> int:
             if total is not None:
                 plan = plan_run(data, args.work, args.split, args.scenes)
                 budget = TimeBudget(total - (time.monotonic() - started), {u.key: len(u.names) for u in plan.units},
+                                    megapixels=unit_megapixels(plan.units),
                                     device="cuda" if hardware.cuda_count() else "cpu")
             summary = run(data, out, config, args.work, args.scenes, args.split, args.stop_after,
                           fresh=args.fresh, budget=budget, model_out=args.model_out, model_overwrite=args.model_overwrite,

@@ -82,6 +82,12 @@ def mean_megapixels(paths: Sequence[Path]) -> float:
     return sum(sizes) / len(sizes) if sizes else 0.3
 
 
+def unit_megapixels(units: Sequence) -> dict[str, float]:
+    """:func:`mean_megapixels` of each unit (a scene or an IMC2025 dataset: its ``key``, ``image_dir`` and
+    ``names``), by key: what :class:`pipeline.run.budget.TimeBudget` shares the time by."""
+    return {u.key: mean_megapixels([Path(u.image_dir) / n for n in u.names]) for u in units}
+
+
 def _working(megapixels: float, max_size: object) -> float:
     """Megapixels of an image of ``megapixels`` (4:3) once its longest side is at most ``max_size`` (None: as is)."""
     if not max_size:

@@ -390,8 +390,8 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
             m = conf["merge"]
             triangulation = _incremental_options(conf, seed)
             triangulation.min_num_matches = 1  # every verified pair of the database makes tracks
-            pieces = [rec for folder in sorted(parts.iterdir(), key=lambda p: int(p.name)) if folder.name.isdigit()
-                      for rec in load_models(folder / "models").values()]
+            folders = sorted((p for p in parts.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+            pieces = [rec for folder in folders for rec in load_models(folder / "models").values()]
             models = join_parts(pieces, database, image_dir, scratch / "join", triangulation, _ba_options(conf),
                                 int(m["min_inliers"]), float(m["max_relative_error"]), seed)
             adjusted = models.get(0)
