@@ -194,29 +194,32 @@ def _free_port() -> int:
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_parts_mapped_on_a_two_node_ray_cluster_register_what_the_local_run_does(
-        street: Path, parted_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    ray = pytest.importorskip("ray")
-    from pipeline.ray import actors
-
+        street: Path, parted_run: Path, tmp_path: Path) -> None:
+    """Two ``ray start`` nodes of one CPU on this machine, joined by the command line in a process of its own (as a
+    user runs it): this test process may have started a local Ray instance before (test_ray.py), and Ray keeps its
+    authentication mode for the whole process (token, its default for a local instance), which a cluster started
+    with RAY_AUTH_MODE=disabled refuses: the joined run's actors were cancelled at once."""
+    pytest.importorskip("ray")
     port = _free_port()
     temp = tempfile.mkdtemp(prefix="ray2n", dir="/tmp")  # Ray's socket paths must stay short
+    # a stale ~/.ray/auth_token would otherwise turn token authentication on for the second node alone
     env = {**os.environ, "RAY_TMPDIR": temp, "RAY_AUTH_MODE": "disabled", "RAY_USAGE_STATS_ENABLED": "0"}
-    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
     start = ["ray", "start", "--num-cpus=1", "--disable-usage-stats"]
     try:
         subprocess.run([*start, "--head", f"--port={port}", "--include-dashboard=false"], env=env, check=True,
                        capture_output=True, timeout=180)
         subprocess.run([*start, f"--address=127.0.0.1:{port}"], env=env, check=True, capture_output=True, timeout=180)
         sets = [*FAST, *PARTS, "run.executor=ray", f"run.ray.address=127.0.0.1:{port}", "run.ray.num_workers=2"]
-        run(street, tmp_path / "sub.csv", load_config(None, sets), tmp_path / "w")
-        assert len(ray.nodes()) == 2
+        cmd = [sys.executable, "-m", "pipeline", "reconstruct", "--data", str(street), "--work", str(tmp_path / "w"),
+               "--out", str(tmp_path / "sub.csv")]
+        for item in sets:
+            cmd += ["--set", item]
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=480)
+        assert done.returncode == 0, done.stderr[-3000:]
         mapped = done_info(tmp_path / "w" / "synthetic" / "street" / "mapped")
         assert len(mapped["nodes"]) == 2  # the parts ran on both nodes
         assert mapped["parts"] == done_info(parted_run / "synthetic" / "street" / "mapped")["parts"]
         assert _registered(tmp_path / "w") == _registered(parted_run)
         assert (tmp_path / "sub.csv").read_bytes() == (parted_run / "sub.csv").read_bytes()
     finally:
-        actors.shutdown()
-        if ray.is_initialized():  # this process joined the cluster: leave it before the cluster goes, or Ray ends
-            ray.shutdown()  # the process a minute after it loses the cluster (the rest of the suite with it)
         subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True, timeout=120)
