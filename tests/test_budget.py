@@ -41,6 +41,10 @@ def test_the_prediction_grows_with_images_pairs_and_pixels(config: dict) -> None
     parted = load_config("configs/kaggle.yaml", [*PINNED, "pairs.strategies=[retrieval]", "mapping.partition.above=300"])
     p400, p800 = predict_scene(400, 0.3, parted).mapping, predict_scene(800, 0.3, parted).mapping
     assert 2.0 < p800 / p400 < m800 / m400 and p800 < m800
+    # just above partition.above with parts larger than the scene: one part and a join, never half a part
+    one = [[*PINNED, "pairs.strategies=[retrieval]", "mapping.partition.above=50", f"mapping.partition.max_images={m}"]
+           for m in (150, 1000)]
+    assert len({predict_scene(60, 0.3, load_config("configs/kaggle.yaml", sets)).mapping for sets in one}) == 1
 
 
 def test_full_config_without_measurement_and_when_time_is_plentiful(config: dict) -> None:

@@ -116,6 +116,30 @@ def test_a_chain_is_cut_into_overlapping_consecutive_parts() -> None:
     assert all(max(p) < n or min(p) >= n for p in parts2) and 2 * n not in set().union(*map(set, parts2))
 
 
+def _connected(nodes: list[int], edges: list[tuple[int, int, float]]) -> bool:
+    sets = DisjointSets(nodes)
+    inside = set(nodes)
+    for i, j, _ in edges:
+        if i in inside and j in inside:
+            sets.union(i, j)
+    return len({sets.find(i) for i in nodes}) == 1
+
+
+def test_no_linked_image_is_left_out_of_every_part_and_each_part_is_connected() -> None:
+    # a hub seen with nine others (a bisection leaves its leaves in pieces of one), then random sparse graphs
+    star = [(0, i, 50.0) for i in range(1, 10)]
+    assert partition(10, star, max_images=4, overlap=0) == [list(range(10))]
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        n = int(rng.integers(12, 80))
+        edges = [(int(i), int(j), float(rng.integers(15, 300))) for i, j in rng.integers(0, n, size=(2 * n, 2)) if i != j]
+        linked = {i for i, j, _ in edges} | {j for _, j, _ in edges}
+        parts = partition(n, edges, max_images=int(rng.integers(4, 20)), overlap=0)
+        assert set().union(*map(set, parts)) == linked
+        assert all(_connected(p, edges) for p in parts)
+        assert sum(len(p) for p in parts) == len(linked)  # no overlap asked: each image in one part
+
+
 def test_the_scale_benchmark_fits_growth_exponents_and_measures_its_process_tree() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
     import bench_scale
@@ -183,6 +207,27 @@ def test_mapping_in_parts_registers_the_street_and_skips_the_undoubted_camera_ch
     again = run(street, parted_run / "again.csv", load_config(None, [*FAST, *PARTS]), parted_run)
     assert set(again.scenes[0].status.values()) == {"cached"}
     assert (parted_run / "again.csv").read_bytes() == (parted_run / "sub.csv").read_bytes()
+
+
+@pytest.mark.slow
+def test_a_part_that_fails_leaves_no_parts_folder_behind(street: Path, parted_run: Path, tmp_path: Path) -> None:
+    from pipeline.sfm import mapper
+
+    conf = load_config(None, [*FAST, *PARTS])
+    database = tmp_path / "database.db"
+    database.write_bytes((parted_run / "synthetic" / "street" / "database.db").read_bytes())
+    seen: list[int] = []
+
+    def crashing(jobs: list, timeout: float | None) -> list[dict]:
+        seen.append(len(jobs))
+        raise RuntimeError("a part crashed")
+
+    with pytest.raises(RuntimeError, match="a part crashed"):
+        mapper.run_with_info(conf["mapping"], 0, database, street / "train" / "synthetic" / "street" / "images",
+                             tmp_path / "mapped", parts_executor=crashing)
+    assert seen and seen[0] >= 3  # the parts were planned and written before the crash
+    assert not (tmp_path / "mapped.parts").exists()  # no database copies left
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("database.db")) == []
 
 
 def _free_port() -> int:

@@ -11,6 +11,7 @@ node it ran on.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import tempfile
 from pathlib import Path
@@ -54,14 +55,20 @@ def parts_executor(ray_conf: dict) -> PartsExecutor:
         refs = [task.remote(conf, seed, Path(db).read_bytes(), str(image_dir), soft, timeout)
                 for conf, seed, db, image_dir, _, soft in jobs]
         infos: list[dict] = []
-        for ref, job in zip(progress(refs, desc="mapping parts", unit="part"), jobs):
-            info, files = ray.get(ref)
-            out = Path(job[4])
-            for rel, data in files.items():
-                (out / rel).parent.mkdir(parents=True, exist_ok=True)
-                (out / rel).write_bytes(data)
-            out.mkdir(parents=True, exist_ok=True)
-            infos.append(info)
+        try:
+            for ref, job in zip(progress(refs, desc="mapping parts", unit="part"), jobs):
+                info, files = ray.get(ref)
+                out = Path(job[4])
+                for rel, data in files.items():
+                    (out / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (out / rel).write_bytes(data)
+                out.mkdir(parents=True, exist_ok=True)
+                infos.append(info)
+        except BaseException:  # one part failed (or Ctrl-C): the others give their CPUs back now
+            for ref in refs:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref, force=True)
+            raise
         nodes = sorted({i["node"] for i in infos})
         logger.info("ray: %d part(s) mapped on %d node(s)", len(jobs), len(nodes))
         return infos

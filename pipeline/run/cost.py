@@ -105,7 +105,7 @@ def _mapping_seconds(n: int, keypoints: float, mapping: Mapping) -> float:
     check = CAMERA_CHECK_S_PER_IMAGE * n
     if not above or n <= above or mapping["method"] != "incremental":
         return MAP_S * scale * n**MAP_EXPONENT + check
-    parts = 2 ** math.ceil(math.log2(n / size))  # recursive bisection: halves until a part fits
+    parts = 2 ** max(0, math.ceil(math.log2(n / size)))  # recursive bisection: halves until a part fits
     per_part = n / parts + overlap
     return parts * MAP_S * scale * per_part**MAP_EXPONENT + JOIN_S * scale * n**JOIN_EXPONENT + check
 

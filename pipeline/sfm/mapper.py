@@ -271,13 +271,29 @@ def _partitioned(conf: dict, database: Path) -> bool:
         return int(db.execute("SELECT COUNT(*) FROM images").fetchone()[0]) > above
 
 
+def _budgeted(soft: float | None, timeout: float | None) -> bool:
+    """Whether ``soft`` is a time budget's limit for the whole mapping (shorter than the half of ``timeout`` that
+    is each COLMAP call's own soft limit), to be shared by the parts and what follows them."""
+    return soft is not None and (timeout is None or soft < timeout / 2 - 1)
+
+
 def _map_parts(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, timeout: float | None,
                soft: float | None, executor: PartsExecutor | None) -> tuple[Path, dict]:
     """Every part of ``database`` mapped into ``<out_dir>.parts/<k>/``; that folder and what happened."""
-    part = conf["partition"]
     folder = out_dir.with_name(out_dir.name + ".parts")
     remove_tree(folder, out_dir.parent)
     folder.mkdir(parents=True)
+    try:
+        return folder, _map_parts_into(folder, conf, seed, database, image_dir, timeout, soft, executor)
+    except BaseException:  # a part that crashed or ran out of time: no database copies left behind
+        remove_tree(folder, out_dir.parent)
+        raise
+
+
+def _map_parts_into(folder: Path, conf: dict, seed: int, database: Path, image_dir: Path, timeout: float | None,
+                    soft: float | None, executor: PartsExecutor | None) -> dict:
+    """The body of :func:`_map_parts`: the parts planned, written and mapped under ``folder``; what happened."""
+    part = conf["partition"]
     database = Path(shutil.copy2(database, folder / "database.db"))  # pycolmap writes into what it opens
     parts = plan_parts(database, int(part["max_images"]), int(part["overlap"]))
     sizes = [len(p) for p in parts]
@@ -285,9 +301,7 @@ def _map_parts(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: 
                 f"{min(sizes)}-{max(sizes)}" if sizes else "0", part["above"])
     # Each part is a COLMAP call of its own, with its own soft limit (half of the hard one); a time budget's shorter
     # limit is shared by the parts (three quarters of it: the join and the passes after it get the rest).
-    share = soft
-    if soft is not None and (timeout is None or soft < timeout / 2 - 1):
-        share = 0.75 * soft / max(1, len(parts))
+    share = 0.75 * soft / max(1, len(parts)) if _budgeted(soft, timeout) else soft
     jobs: list[PartJob] = []
     for k, names in enumerate(parts):
         (folder / str(k)).mkdir()
@@ -297,8 +311,8 @@ def _map_parts(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: 
     infos = (executor or map_parts_here)(jobs, timeout)
     for _, _, db, _, _, _ in jobs:
         db.unlink(missing_ok=True)
-    return folder, {"parts": [len(p) for p in parts], "time_limited": any(i.get("time_limited") for i in infos),
-                    "nodes": sorted({i["node"] for i in infos if i.get("node")})}
+    return {"parts": [len(p) for p in parts], "time_limited": any(i.get("time_limited") for i in infos),
+            "nodes": sorted({i["node"] for i in infos if i.get("node")})}
 
 
 def map_part(conf: dict, seed: int, database: Path, image_dir: Path, out: Path, soft: float | None) -> dict:
@@ -350,7 +364,7 @@ def run_with_info(conf: dict, seed: int, database: Path, image_dir: Path, out_di
     if _partitioned(conf, Path(database)):
         parts, parted = _map_parts(conf, int(seed), Path(database), Path(image_dir), out_dir, timeout, soft,
                                    parts_executor)
-        if soft is not None and timeout is not None and soft < timeout / 2 - 1:  # a time budget's limit: what is left
+        if _budgeted(soft, timeout):  # a time budget's limit: what is left of it
             soft = max(1.0, soft - (time.monotonic() - started))
     call = (conf, int(seed), Path(database), Path(image_dir), out_dir, soft, parts)
     try:

@@ -4,9 +4,12 @@ Images are nodes, verified pairs edges weighted by their inlier counts. A set of
 is cut in two by the sign of the Fiedler vector of its normalised graph Laplacian, split at the median so the two
 halves are equal (spectral bisection: the cut that severs the least inlier weight for balanced halves, the same
 goal as COLMAP's normalised-cut scene clustering); a set that is not connected is first split into its
-components. Each final part then takes in the ``overlap`` outside images joined to it by the most inliers, so
-that neighbouring parts share registered images to be put in one frame by. Everything is ordered by image index
-and the eigenvector's sign fixed, so the parts depend on the graph only.
+components, whatever its size (a bisection can leave a half in pieces: the leaves of a hub image). Pieces of fewer
+than ``MIN_PART`` images join the piece they share the most inliers with, so that no linked image is left out of
+every part (the part may then hold more than ``max_images``). Each final part then takes in the ``overlap``
+outside images joined to it by the most inliers, so that neighbouring parts share registered images to be put in
+one frame by. Everything is ordered by image index and the eigenvector's sign fixed, so the parts depend on the
+graph only. The graph is held as a dense matrix (8 bytes per image pair: 72 MB at 3,000 images).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.sfm.disjoint_sets import DisjointSets
+
+MIN_PART = 3  # a piece of fewer images joins its best-linked neighbour (a model needs at least three images)
 
 
 def _components(nodes: np.ndarray, weights: np.ndarray) -> list[np.ndarray]:
@@ -42,20 +47,41 @@ def _bisect(nodes: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 
 def _split(nodes: np.ndarray, graph: np.ndarray, max_images: int) -> list[np.ndarray]:
-    """``nodes`` cut into sets of at most ``max_images`` (recursive bisection of each component)."""
-    if len(nodes) <= max_images:
-        return [nodes]
+    """``nodes`` cut into connected sets of at most ``max_images`` (recursive bisection of each component)."""
     weights = graph[np.ix_(nodes, nodes)]
     components = _components(nodes, weights)
     if len(components) > 1:
         return [part for c in components for part in _split(c, graph, max_images)]
+    if len(nodes) <= max_images:
+        return [nodes]
     a, b = _bisect(nodes, weights)
     return _split(a, graph, max_images) + _split(b, graph, max_images)
 
 
+def _absorb_small(pieces: list[np.ndarray], graph: np.ndarray) -> list[np.ndarray]:
+    """Each piece of fewer than ``MIN_PART`` images (smallest first) merged into the piece it shares the most inlier
+    weight with; one linked to no other piece stays as it is."""
+    pieces = [np.sort(p) for p in pieces]
+    alone: set[int] = set()  # first node of the small pieces with no link to another piece
+    while True:
+        small = [k for k, p in enumerate(pieces) if len(p) < MIN_PART and int(p[0]) not in alone]
+        if not small:
+            return pieces
+        k = min(small, key=lambda k: (len(pieces[k]), int(pieces[k][0])))
+        pull = graph[pieces[k]].sum(axis=0)
+        links = [float(pull[piece].sum()) if q != k else 0.0 for q, piece in enumerate(pieces)]
+        best = int(np.argmax(links))
+        if links[best] <= 0:
+            alone.add(int(pieces[k][0]))
+            continue
+        pieces[best] = np.sort(np.concatenate([pieces[best], pieces[k]]))
+        del pieces[k]
+
+
 def partition(n_images: int, edges: list[tuple[int, int, float]], max_images: int, overlap: int) -> list[list[int]]:
     """Overlapping parts (lists of image indices, each sorted) of the graph of ``n_images`` nodes and weighted
-    ``edges`` (i, j, weight); see the module docstring. Images with no edge are left out of every part."""
+    ``edges`` (i, j, weight); see the module docstring. Every image with an edge is in at least one part; images
+    with no edge are in none."""
     if max_images < 2:
         raise ValueError(f"max_images must be at least 2, got {max_images}")
     graph = np.zeros((n_images, n_images), np.float64)
@@ -64,7 +90,7 @@ def partition(n_images: int, edges: list[tuple[int, int, float]], max_images: in
             graph[i, j] += float(w)
             graph[j, i] += float(w)
     linked = np.flatnonzero(graph.sum(axis=1) > 0)
-    parts = [p for p in _split(linked, graph, max_images) if len(p) >= 2]
+    parts = _absorb_small(_split(linked, graph, max_images), graph)
     out = []
     for part in parts:
         inside = np.zeros(n_images, bool)
