@@ -95,6 +95,53 @@ def test_narrow_field_of_view_keeps_the_centre() -> None:
     assert decisions[0].refined and not np.allclose(_pp(loose.cameras[1]), [SIZE[0] / 2, SIZE[1] / 2])
 
 
+def test_a_large_model_is_decided_on_a_sub_model_and_adjusted_in_place() -> None:
+    whole, _ = _model(focal_factor=1.1, n_images=14)
+    reference, by_copy = principal_point.refine(whole, _options(), max_sigma=0.005, min_images=3)
+    rec, truth = _model(focal_factor=1.1, n_images=14)
+    refined, decisions = principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3, trial_images=8)
+    assert refined is rec and [d.refined for d in decisions] == [True], decisions
+    # fewer images determine the principal point less well: the sub-model's check is the stricter one
+    assert decisions[0].sigma > by_copy[0].sigma
+    # the whole model's adjustment is the one the copy got: the same principal point and poses
+    assert np.allclose(_pp(refined.cameras[1]), _pp(reference.cameras[1]), atol=1e-6)
+    assert np.linalg.norm(_pp(refined.cameras[1]) - truth[1]) < 2.0
+    pose, ref_pose = refined.images[5].cam_from_world(), reference.images[5].cam_from_world()
+    assert np.allclose(pose.matrix(), ref_pose.matrix(), atol=1e-6)
+
+
+def test_the_sub_model_holds_the_nearest_images_and_the_points_they_share() -> None:
+    rec, _ = _model(focal_factor=1.1, n_images=14)
+    chosen = principal_point._nearest(rec, 1, 5)
+    seed = max(rec.reg_image_ids(), key=lambda i: rec.images[i].num_points3D)
+    assert seed in chosen and len(chosen) == 5
+    gaps = sorted(np.linalg.norm(rec.images[i].projection_center() - rec.images[seed].projection_center())
+                  for i in rec.reg_image_ids())
+    assert max(np.linalg.norm(rec.images[i].projection_center() - rec.images[seed].projection_center())
+               for i in chosen) == pytest.approx(gaps[4])
+    sub = principal_point.sub_model(rec, set(chosen))
+    assert sorted(sub.reg_image_ids()) == sorted(chosen)
+    shared = [p for p in rec.points3D.values() if len({e.image_id for e in p.track.elements} & set(chosen)) >= 2]
+    assert 0 < sub.num_points3D() == len(shared)
+    assert sub.compute_num_observations() < rec.compute_num_observations()  # the tracks are cut
+    assert np.allclose(sorted(tuple(p.xyz) for p in sub.points3D.values()), sorted(tuple(p.xyz) for p in shared))
+    for point in sub.points3D.values():
+        images = [e.image_id for e in point.track.elements]
+        assert set(images) <= set(chosen) and len(set(images)) >= 2
+    # keypoints and poses are those of the model
+    assert np.allclose(sub.images[chosen[0]].points2D[3].xy, rec.images[chosen[0]].points2D[3].xy)
+    assert np.allclose(sub.images[chosen[0]].cam_from_world().matrix(), rec.images[chosen[0]].cam_from_world().matrix())
+
+
+def test_a_large_model_whose_principal_point_is_undetermined_is_left_alone() -> None:
+    rec, _ = _model(focal_factor=5.0, n_images=14)
+    poses = {i: rec.images[i].cam_from_world().matrix() for i in rec.reg_image_ids()}
+    kept, decisions = principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3, trial_images=8)
+    assert kept is rec and [d.refined for d in decisions] == [False]
+    assert np.allclose(_pp(kept.cameras[1]), [SIZE[0] / 2, SIZE[1] / 2])
+    assert all(np.array_equal(kept.images[i].cam_from_world().matrix(), m) for i, m in poses.items())
+
+
 def test_per_image_cameras_and_small_groups_are_not_touched() -> None:
     rec, _ = _model(focal_factor=1.1, per_image=True)
     assert principal_point.refine(rec, _options(), max_sigma=0.005, min_images=3) == (rec, [])

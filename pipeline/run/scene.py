@@ -27,6 +27,7 @@ from pipeline.config import save_config
 from pipeline.infra import hardware
 from pipeline.infra.failures import InputError, Interrupted
 from pipeline.infra.locks import run_lock
+from pipeline.infra.memory import release_freed_memory
 from pipeline.infra.paths import inside, work_name
 from pipeline.infra.runtime import seed_everything, set_colmap_log_level
 from pipeline.io.atomic import write_text_atomic
@@ -162,6 +163,7 @@ def _stages(scene: SceneInput, work: Path, config: dict, context: Context, stop_
                 status, info = run_stage(stage, config, work, context)
         except KeyboardInterrupt as exc:
             raise Interrupted(scene.key, stage.name, exc) from None
+        release_freed_memory()  # what the stage freed leaves this process (the next stage's children need it)
         result.status[stage.name] = status
         result.partial = result.partial or status == "incomplete"
         result.files[stage.name] = stage.output

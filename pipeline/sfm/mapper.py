@@ -25,6 +25,7 @@ import numpy as np
 import pycolmap
 
 from pipeline.infra.isolation import report_progress, run_isolated
+from pipeline.infra.memory import release_freed_memory
 from pipeline.infra.paths import remove_tree
 from pipeline.infra.progress import progress
 from pipeline.io.models import Models, best_model, largest_first, load_models, poses_by_name
@@ -431,6 +432,7 @@ def _map(conf: dict, seed: int, database: Path, image_dir: Path, out_dir: Path, 
     if grew:  # the mapper and the adjustments normalise the frame: put the model back in the one it had
         models[0] = _in_frame_of(models[0], old)
     pp = conf["principal_point"]
+    release_freed_memory()  # the mapper's and the adjustments' working memory, before principal points
     if pp["mode"] == "where_determined" and not _fixed_intrinsics(conf):
         ba_options = _ba_options(conf)
         for k in list(models):

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pycolmap
 
+from pipeline.infra.memory import release_freed_memory
 from pipeline.io.models import Models
 from pipeline.sfm.geometry import ransac_sim3
 from pipeline.sfm.merging import MIN_INLIER_RATIO, correspondences, registered_names
@@ -105,6 +106,7 @@ def join_parts(pieces: list[pycolmap.Reconstruction], database: Path, image_dir:
         joined = pycolmap.triangulate_points(union, str(database), str(image_dir), str(work), clear_points=True,
                                              options=triangulation)
         del union
+    release_freed_memory()  # the parts' models and the triangulator's copy of the database are gone
     pycolmap.bundle_adjustment(joined, ba_options)
     logger.info("parts: %d model(s) of %d part(s) joined into one of %d images (%.2f px); %d left apart",
                 count, count + len(left), joined.num_reg_images(), joined.compute_mean_reprojection_error(), len(left))

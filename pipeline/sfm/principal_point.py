@@ -10,6 +10,12 @@ tell the two apart. So this step refines the principal point of each camera shar
 (1-sigma under 1 px keypoint noise, worst direction), and keeps the refinement only where that is at
 most ``max_sigma`` of the camera's longest side and the shift stays inside ``MAX_SHIFT`` of it; other
 cameras keep the centre.
+
+Above ``TRIAL_IMAGES`` registered images the question is asked of a sub-model instead of a copy of the whole one
+(a copy, its bundle adjustment and the covariance of every pose held the memory of a large scene several times
+over): for each candidate camera, its ``TRIAL_IMAGES`` images nearest to its best-observed one, with the points
+they share. A sub-model determines a principal point less well than the whole model does, so the check only gets
+stricter. Where it accepts, the whole model is adjusted once, in place, with those principal points free.
 """
 
 from __future__ import annotations
@@ -21,10 +27,13 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from pipeline.infra.memory import release_freed_memory
+
 logger = logging.getLogger(__name__)
 
 MAX_SHIFT = 0.1  # a principal point more than 10% of the longest side from the centre is not believed
 COVARIANCE_DAMPING = 1e-6  # Hessian damping of the covariance solve (tolerates poorly conditioned points)
+TRIAL_IMAGES = 200  # above this many registered images, the decision is taken on a sub-model of this many per camera
 
 
 @dataclass(frozen=True)
@@ -74,15 +83,54 @@ def _sigma(covariance: pycolmap.BACovariance | None, camera: pycolmap.Camera) ->
     return float(np.sqrt(max(np.linalg.eigvalsh(block).max(), 0.0)))
 
 
+def _nearest(rec: pycolmap.Reconstruction, camera_id: int, limit: int) -> list[int]:
+    """The ``limit`` registered images of ``camera_id`` whose centres are nearest to that of its image observing the
+    most 3D points (ties by image id): a compact, well-connected piece of the model."""
+    ids = sorted(i for i in rec.reg_image_ids() if rec.images[i].camera_id == camera_id)
+    seed = max(ids, key=lambda i: (rec.images[i].num_points3D, -i))
+    centres = np.array([rec.images[i].projection_center() for i in ids])
+    order = np.argsort(np.linalg.norm(centres - rec.images[seed].projection_center(), axis=1), kind="stable")
+    return [ids[k] for k in order[:limit]]
+
+
+def sub_model(rec: pycolmap.Reconstruction, image_ids: set[int]) -> pycolmap.Reconstruction:
+    """A new model of ``image_ids`` (poses, cameras and keypoints of ``rec``) and the points at least two of them
+    observe, their tracks cut to those images."""
+    sub = pycolmap.Reconstruction()
+    for camera_id in sorted({rec.images[i].camera_id for i in image_ids}):
+        sub.add_camera_with_trivial_rig(rec.cameras[camera_id])
+    point_ids: set[int] = set()
+    for image_id in sorted(image_ids):
+        image = rec.images[image_id]
+        keypoints = np.array([p.xy for p in image.points2D], dtype=np.float64).reshape(-1, 2)
+        sub.add_image_with_trivial_frame(pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image_id,
+                                                        keypoints=keypoints), image.cam_from_world())
+        point_ids.update(p.point3D_id for p in image.points2D if p.has_point3D())
+    for point_id in sorted(point_ids):
+        point = rec.points3D[point_id]
+        elements = [e for e in point.track.elements if e.image_id in image_ids]
+        if len({e.image_id for e in elements}) >= 2:
+            sub.add_point3D(point.xyz, pycolmap.Track(elements), point.color)
+    return sub
+
+
 def refine(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptions, max_sigma: float,
-           min_images: int) -> tuple[pycolmap.Reconstruction, list[Decision]]:
-    """The model with the principal points refined where determined (``rec`` itself when none is), and the
-    decision for each camera shared by at least ``min_images`` registered images."""
+           min_images: int, trial_images: int = TRIAL_IMAGES) -> tuple[pycolmap.Reconstruction, list[Decision]]:
+    """The model with the principal points refined where determined (``rec`` itself when none is; above
+    ``trial_images`` registered images, ``rec`` adjusted in place), and the decision for each camera shared by at
+    least ``min_images`` registered images."""
     counts = Counter(rec.images[i].camera_id for i in rec.reg_image_ids())
     candidates = sorted(c for c, n in counts.items() if n >= min_images)
     if not candidates:
         return rec, []
-    trial = pycolmap.Reconstruction(rec)
+    large = rec.num_reg_images() > trial_images
+    if large:
+        chosen = {i for c in candidates for i in _nearest(rec, c, trial_images)}
+        trial = sub_model(rec, chosen)
+        logger.info("principal points: decided on a sub-model of %d of the %d registered images (%d points)",
+                    trial.num_reg_images(), rec.num_reg_images(), trial.num_points3D())
+    else:
+        trial = pycolmap.Reconstruction(rec)
     adjuster = _adjust(trial, set(candidates), options)
     covariance = None
     if adjuster is not None:
@@ -103,8 +151,15 @@ def refine(rec: pycolmap.Reconstruction, options: pycolmap.BundleAdjustmentOptio
                     before.width, before.height, "refined from" if ok else "kept at",
                     before.principal_point_x, before.principal_point_y, after.principal_point_x,
                     after.principal_point_y, 100 * sigma, size, 100 * max_sigma, 100 * shift)
+    del adjuster, covariance
     accepted = {d.camera_id for d in decisions if d.refined}
     if not accepted:
+        return rec, decisions
+    if large:  # no copy: the whole model adjusted once, its accepted principal points free
+        del trial
+        release_freed_memory()
+        if _adjust(rec, accepted, options) is None:
+            logger.warning("principal points: the whole model's adjustment was not usable (kept as it ended)")
         return rec, decisions
     if accepted != set(candidates):
         trial = pycolmap.Reconstruction(rec)
